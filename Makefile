@@ -1,0 +1,43 @@
+# The two commands a newcomer runs: `make demo` and `make test`.
+# Both set up what they need (system packages, .venv with Python 3.12) and are safe to run twice.
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+export HF_HUB_OFFLINE ?= 1
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+.PHONY: setup system venv test test-slow demo bench clean
+
+setup: system venv
+
+system:
+	@bash scripts/setup_system.sh
+
+# Python 3.12 is required by lerobot 0.6; find one without hard-coding a path.
+$(STAMP): pyproject.toml
+	@if [ ! -x $(PY) ]; then bash scripts/make_venv.sh $(VENV); fi
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -e '.[test]'
+	$(PY) -m pip check
+	@touch $(STAMP)
+
+venv: $(STAMP)
+
+test: setup
+	$(PY) -m pytest -q
+
+test-slow: setup
+	$(PY) -m pytest -q -m slow
+
+demo: setup
+	bash examples/demo.sh
+
+bench: setup
+	$(PY) benchmarks/tokenizer_speed.py
+	$(PY) benchmarks/policy_latency.py
+	$(PY) benchmarks/env_throughput.py
+
+clean:
+	rm -rf outputs build *.egg-info

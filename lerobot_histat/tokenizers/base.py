@@ -1,0 +1,147 @@
+"""The one interface every action tokenizer implements.
+
+A policy holds an :class:`ActionTokenizer` without knowing which one it is. It hands over a batch of
+action sequences ``(B, S, action_dim)`` (already normalised by the policy's pre-processor) and their
+normalised timestamps ``(B, S)`` in [0, 1], and gets back a :class:`TokenizerOutput`:
+
+- ``embeddings`` ``(B, S, embedding_dim)``: one vector per action, what the policy projects into its
+  transformer width (for VQ tokenizers: the quantised latent the decoder reads);
+- ``codes`` ``(B, S, n_levels)`` long, or ``None`` for continuous tokenizers (MLP);
+- ``reconstruction`` ``(B, S, action_dim)``: the decoded actions;
+- ``losses``: named, *unweighted*, differentiable loss terms;
+- ``loss``: their weighted total (what the policy adds to its own loss);
+- ``metrics``: floats for logging (code usage, perplexity, ...).
+
+Tokenizer configs are draccus choices, so ``--policy.tokenizer.type=histat|lipvq|vq|lfq|fast|bin|mlp``
+selects one on the LeRobot command line. All learned and fitted state lives in the module's
+``state_dict`` (parameters and buffers), so it is saved in the policy's safetensors file.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+
+import draccus
+import torch
+from torch import Tensor, nn
+
+
+@dataclass
+class TokenizerConfig(draccus.ChoiceRegistry, abc.ABC):
+    """Fields every tokenizer shares. ``action_dim`` is filled in by the policy from the dataset."""
+
+    action_dim: int = 7
+    # Length of the action sequences the tokenizer is trained on (the paper's S).
+    seq_len: int = 16
+
+    @property
+    def type(self) -> str:
+        return self.get_choice_name(self.__class__)
+
+
+@dataclass
+class TokenizerOutput:
+    embeddings: Tensor
+    reconstruction: Tensor
+    loss: Tensor
+    losses: dict[str, Tensor] = field(default_factory=dict)
+    metrics: dict[str, float] = field(default_factory=dict)
+    codes: Tensor | None = None
+
+
+class TokenizerInputError(ValueError):
+    """Raised for action batches a tokenizer cannot take; the message names the problem and the fix."""
+
+
+class ActionTokenizer(nn.Module, abc.ABC):
+    """Base class. Subclasses set ``config_class`` and implement ``forward``/``encode``/``decode``."""
+
+    config_class: type[TokenizerConfig]
+    # Shortest sequence the tokenizer accepts (FAST needs whole chunks; per-action tokenizers need 1).
+    min_seq_len: int = 1
+    # Tokenizers with dataset-fitted state (binning, FAST) set this and implement ``fit``.
+    requires_fit: bool = False
+
+    def __init__(self, config: TokenizerConfig):
+        super().__init__()
+        self.config = config
+
+    # -- what the policy needs to know -------------------------------------------------------------
+    @property
+    @abc.abstractmethod
+    def embedding_dim(self) -> int:
+        """Size of the per-action embedding returned in ``TokenizerOutput.embeddings``."""
+
+    @property
+    def is_fitted(self) -> bool:
+        return True
+
+    def fit(self, actions: Tensor, episode_index: Tensor | None = None) -> None:
+        """Fit dataset-dependent state from training actions ``(N, action_dim)`` (normalised as the
+        policy sees them; ``episode_index`` ``(N,)`` lets chunked tokenizers keep chunks inside one
+        episode). No-op for tokenizers that learn everything by gradient descent."""
+
+    # -- the three operations -----------------------------------------------------------------------
+    @abc.abstractmethod
+    def forward(self, actions: Tensor, timestamps: Tensor | None = None,
+                action_is_pad: Tensor | None = None) -> TokenizerOutput:
+        """Training/inference pass: embeddings, codes, reconstruction and losses."""
+
+    def encode(self, actions: Tensor, timestamps: Tensor | None = None) -> Tensor:
+        """Per-action embeddings ``(B, S, embedding_dim)`` only (no loss bookkeeping)."""
+        return self.forward(actions, timestamps).embeddings
+
+    @abc.abstractmethod
+    def decode(self, codes_or_embeddings: Tensor) -> Tensor:
+        """Actions ``(B, S, action_dim)`` from what ``forward`` returned as ``codes`` (discrete
+        tokenizers) or ``embeddings`` (continuous ones)."""
+
+    # -- input checks shared by all tokenizers ------------------------------------------------------
+    def check_actions(self, actions: Tensor, timestamps: Tensor | None = None) -> None:
+        name = type(self).__name__
+        if not isinstance(actions, Tensor):
+            raise TokenizerInputError(f"{name}: actions must be a torch.Tensor, got {type(actions).__name__}")
+        if actions.ndim != 3:
+            raise TokenizerInputError(
+                f"{name}: actions must have shape (batch, seq_len, action_dim), got {tuple(actions.shape)}; "
+                "add a batch or sequence dimension with actions[None] / actions[:, None]."
+            )
+        if actions.shape[-1] != self.config.action_dim:
+            raise TokenizerInputError(
+                f"{name}: action dimension is {actions.shape[-1]} but the tokenizer was built for "
+                f"action_dim={self.config.action_dim}; set --policy.tokenizer.action_dim (the policy sets it "
+                "from the dataset's 'action' feature) or pass actions of the right size."
+            )
+        if actions.shape[1] < self.min_seq_len:
+            raise TokenizerInputError(
+                f"{name}: sequence length {actions.shape[1]} is shorter than the {self.min_seq_len} actions "
+                "this tokenizer needs; pad the sequence or lower the tokenizer's chunk length."
+            )
+        if not torch.isfinite(actions).all():
+            bad = (~torch.isfinite(actions)).nonzero()[0].tolist()
+            raise TokenizerInputError(
+                f"{name}: actions contain NaN or inf (first at index {bad}); clean the dataset or check the "
+                "normalisation statistics (a zero std gives inf)."
+            )
+        if timestamps is not None and timestamps.shape != actions.shape[:2]:
+            raise TokenizerInputError(
+                f"{name}: timestamps must have shape {tuple(actions.shape[:2])} (batch, seq_len), "
+                f"got {tuple(timestamps.shape)}"
+            )
+        if self.requires_fit and not self.is_fitted:
+            raise TokenizerInputError(
+                f"{name}: used before fitting; call tokenizer.fit(actions) on training actions first "
+                "(the policy does this from its dataset when it is created)."
+            )
+
+
+def make_tokenizer(config: TokenizerConfig) -> ActionTokenizer:
+    """Build the tokenizer a config names. Tokenizer modules register themselves in ``REGISTRY``."""
+    from lerobot_histat.tokenizers import REGISTRY
+
+    try:
+        cls = REGISTRY[config.type]
+    except KeyError as e:
+        raise ValueError(f"unknown tokenizer type {config.type!r}; known: {sorted(REGISTRY)}") from e
+    return cls(config)
