@@ -1,0 +1,403 @@
+"""ManiSkill3 as a LeRobot env type: ``--env.type=maniskill --env.task=PickCube-v1``.
+
+Three pieces live here:
+
+* :class:`ManiSkillEnvConfig` -- the ``EnvConfig`` subclass LeRobot's CLI parses (``lerobot-eval``,
+  ``lerobot-train --env.type=maniskill``). Its ``create_envs`` builds gymnasium vector envs of
+  :class:`ManiSkillLeRobotEnv`.
+* :class:`ManiSkillLeRobotEnv` -- one ManiSkill env (``num_envs=1``) re-shaped to LeRobot's convention:
+  numpy observations ``agent_pos`` / ``environment_state`` / ``pixels`` (``{camera: uint8 HxWx3}``),
+  ``info["is_success"]`` on every step, ``render()`` -> uint8 frame, ``task_description`` attribute, and
+  ``privileged_state()`` for the scripted experts.
+* small task table (:data:`TASKS`) naming the objects, language description and state layout per task.
+
+Observation layout (all float32):
+
+* ``agent_pos`` (16): Panda joint positions (7 arm + 2 finger) then TCP position (3) and TCP
+  quaternion (4, wxyz), in the world frame.
+* ``environment_state``: PickCube / PushCube (10) = cube position (3), cube quaternion (4, wxyz), goal
+  position (3); StackCube (14) = red cube pose (7) then green cube pose (7).
+* ``pixels/<camera>``: uint8 HxWx3 RGB at ``observation_height x observation_width``.
+* ``pixels/<camera>_depth`` (when ``use_depth``): uint8 HxWx3, the camera's z-depth in metres mapped
+  linearly from ``[0, depth_max_m]`` to ``[0, 255]`` (farther than ``depth_max_m`` saturates at 255) and
+  repeated over 3 channels. Why 3 channels: LeRobot's video encoding and the ImageNet backbones of its
+  policies expect 3-channel images, so depth then flows through every LeRobot tool unchanged.
+
+The simulator is imported lazily (inside functions): this module is imported when LeRobot discovers our
+plugin, and importing ``mani_skill`` there would slow every ``lerobot-*`` command by seconds.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ManiSkillTask:
+    """Static facts about one supported ManiSkill task."""
+
+    description: str
+    #: names of the environment_state blocks, in order (each an object pose (7) or a position (3))
+    state_blocks: tuple[tuple[str, int], ...]
+    default_episode_length: int
+
+
+TASKS: dict[str, ManiSkillTask] = {
+    "PickCube-v1": ManiSkillTask(
+        description="pick up the red cube and move it to the green goal position",
+        state_blocks=(("cube_pose", 7), ("goal_pos", 3)),
+        default_episode_length=100,
+    ),
+    "PushCube-v1": ManiSkillTask(
+        description="push the blue cube into the red and white target region",
+        state_blocks=(("cube_pose", 7), ("goal_pos", 3)),
+        default_episode_length=100,
+    ),
+    "StackCube-v1": ManiSkillTask(
+        description="pick up the red cube and stack it on top of the green cube",
+        state_blocks=(("cube_pose", 7), ("target_cube_pose", 7)),
+        default_episode_length=200,
+    ),
+}
+
+#: cameras of ManiSkill's tabletop tasks; "hand_camera" exists on the ``panda_wristcam`` robot, which we
+#: select automatically when it is asked for.
+CAMERAS = ("base_camera", "hand_camera")
+CONTROL_MODES = (
+    "pd_ee_delta_pose",
+    "pd_ee_delta_pos",
+    "pd_ee_target_delta_pose",
+    "pd_ee_target_delta_pos",
+    "pd_joint_delta_pos",
+    "pd_joint_pos",
+)
+SIM_BACKENDS = ("auto", "physx_cpu", "physx_cuda", "cpu", "gpu")
+OBS_TYPES = ("state", "pixels_agent_pos")
+AGENT_POS_DIM = 16
+
+VULKAN_HELP = (
+    "ManiSkill3 (SAPIEN) needs a Vulkan device even for state observations. No usable Vulkan device "
+    "was found. On a CPU-only machine install the software device lavapipe from Mesa >= 24.3 plus the "
+    "loader: run `bash scripts/setup_system.sh`, or on Debian 12 `apt-get install -t bookworm-backports "
+    "mesa-vulkan-drivers libvulkan1` (Debian 13: `apt-get install mesa-vulkan-drivers libvulkan1`). "
+    "Check with `vulkaninfo --summary`."
+)
+
+
+def _check_choice(name: str, value: Any, choices: tuple | list | dict) -> None:
+    if value not in choices:
+        raise ValueError(f"unknown {name} {value!r}; valid choices: {', '.join(map(str, choices))}")
+
+
+def resolve_sim_backend(sim_backend: str) -> str:
+    """``auto`` -> ``physx_cuda`` when torch sees a GPU, else ``physx_cpu``."""
+    if sim_backend != "auto":
+        return sim_backend
+    import torch
+
+    return "physx_cuda" if torch.cuda.is_available() else "physx_cpu"
+
+
+@EnvConfig.register_subclass("maniskill")
+@dataclass
+class ManiSkillEnvConfig(EnvConfig):
+    """ManiSkill3 tabletop tasks with the Panda arm, in LeRobot's env convention (see module doc)."""
+
+    task: str | None = "PickCube-v1"
+    #: ManiSkill's control frequency for these tasks (simulation runs at 100 Hz; fps must divide 100)
+    fps: int = 20
+    #: steps before truncation; 0 = the task's default (100 for PickCube/PushCube, 200 for StackCube)
+    episode_length: int = 0
+    obs_type: str = "state"
+    camera_names: list[str] = field(default_factory=lambda: ["base_camera"])
+    observation_height: int = 64
+    observation_width: int = 64
+    use_depth: bool = False
+    #: depth in [0, depth_max_m] metres is mapped to uint8 [0, 255]
+    depth_max_m: float = 2.0
+    control_mode: str = "pd_ee_delta_pose"
+    render_mode: str = "rgb_array"
+    #: side of the square frames ``render()`` returns (videos of lerobot-eval)
+    render_size: int = 256
+    sim_backend: str = "auto"
+    #: end the episode as soon as the task reports success (LeRobot's pusht/aloha convention)
+    terminate_on_success: bool = True
+    #: ManiSkill's initial joint noise (its default); 0 gives the same robot start every episode
+    robot_init_qpos_noise: float = 0.02
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _check_choice("ManiSkill task", self.task, TASKS)
+        _check_choice("obs_type", self.obs_type, OBS_TYPES)
+        _check_choice("control_mode", self.control_mode, CONTROL_MODES)
+        _check_choice("sim_backend", self.sim_backend, SIM_BACKENDS)
+        if isinstance(self.camera_names, str):  # allow "--env.camera_names=a,b" style strings
+            self.camera_names = [c.strip() for c in self.camera_names.split(",") if c.strip()]
+        for cam in self.camera_names:
+            _check_choice("camera", cam, CAMERAS)
+        if self.obs_type == "pixels_agent_pos" and not self.camera_names:
+            raise ValueError("obs_type 'pixels_agent_pos' needs at least one camera in camera_names")
+        if self.fps <= 0 or 100 % self.fps:
+            raise ValueError(f"fps must divide ManiSkill's 100 Hz simulation rate (e.g. 10, 20, 25), got {self.fps}")
+        if min(self.observation_height, self.observation_width, self.render_size) <= 0:
+            raise ValueError("observation_height, observation_width and render_size must be positive")
+        if self.episode_length < 0:
+            raise ValueError(f"episode_length must be >= 0 (0 = task default), got {self.episode_length}")
+        if self.episode_length == 0:
+            self.episode_length = TASKS[self.task].default_episode_length
+
+        self.features[ACTION] = PolicyFeature(type=FeatureType.ACTION, shape=(self.action_dim,))
+        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(AGENT_POS_DIM,))
+        self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(self.env_state_dim,))
+        self.features_map.update(
+            {ACTION: ACTION, "agent_pos": OBS_STATE, "environment_state": OBS_ENV_STATE}
+        )
+        for key in self.image_keys:
+            shape = (self.observation_height, self.observation_width, 3)
+            self.features[f"pixels/{key}"] = PolicyFeature(type=FeatureType.VISUAL, shape=shape)
+            self.features_map[f"pixels/{key}"] = f"{OBS_IMAGES}.{key}"
+
+    # -- derived facts ------------------------------------------------------------------------------
+    @property
+    def action_dim(self) -> int:
+        if "joint" in self.control_mode:
+            return 8
+        return 4 if self.control_mode.endswith("_pos") else 7
+
+    @property
+    def env_state_dim(self) -> int:
+        return sum(n for _, n in TASKS[self.task].state_blocks)
+
+    @property
+    def image_keys(self) -> list[str]:
+        """Keys under ``pixels`` (RGB cameras, then their depth images)."""
+        if self.obs_type != "pixels_agent_pos":
+            return []
+        keys = list(self.camera_names)
+        if self.use_depth:
+            keys += [f"{cam}_depth" for cam in self.camera_names]
+        return keys
+
+    @property
+    def robot_uids(self) -> str:
+        return "panda_wristcam" if "hand_camera" in self.camera_names and self.image_keys else "panda"
+
+    @property
+    def maniskill_obs_mode(self) -> str:
+        if not self.image_keys:
+            return "none"  # we read state from the simulator ourselves; skip ManiSkill's obs work
+        return "rgb+depth" if self.use_depth else "rgb"
+
+    @property
+    def gym_kwargs(self) -> dict:
+        """Keyword arguments for ``gym.make(task, ...)`` of ManiSkill."""
+        kwargs: dict[str, Any] = {
+            "num_envs": 1,
+            "obs_mode": self.maniskill_obs_mode,
+            "control_mode": self.control_mode,
+            "render_mode": self.render_mode,
+            "sim_backend": resolve_sim_backend(self.sim_backend),
+            "robot_uids": self.robot_uids,
+            "robot_init_qpos_noise": self.robot_init_qpos_noise,
+            "sensor_configs": {"width": self.observation_width, "height": self.observation_height},
+            "human_render_camera_configs": {"width": self.render_size, "height": self.render_size},
+            # our wrapper truncates; keep ManiSkill's own TimeLimit out of the way
+            "max_episode_steps": self.episode_length + 1,
+        }
+        if self.fps != 20:
+            kwargs["sim_config"] = {"sim_freq": 100, "control_freq": self.fps}
+        return kwargs
+
+    # -- env construction ---------------------------------------------------------------------------
+    def make_single_env(self, render_mode: str | None = "rgb_array") -> ManiSkillLeRobotEnv:
+        """One LeRobot-convention env (not vectorised), for the recorder, experts and tests."""
+        return ManiSkillLeRobotEnv(self, render_mode=render_mode)
+
+    def create_envs(
+        self, n_envs: int, use_async_envs: bool = False
+    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        """``{"maniskill": {0: VectorEnv}}`` as ``lerobot.envs.factory.make_env`` / lerobot-eval expect."""
+        if n_envs < 1:
+            raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+        env_cls = _make_vec_env_cls(use_async_envs, n_envs)
+        # partial of a module-level function: picklable for AsyncVectorEnv's worker processes
+        fns = [partial(_make_env_from_config, self, self.render_mode) for _ in range(n_envs)]
+        extra: dict[str, Any] = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+        if env_cls is gym.vector.AsyncVectorEnv:
+            extra["context"] = "forkserver"
+        return {self.type: {0: env_cls(fns, **extra)}}
+
+
+def _make_env_from_config(cfg: ManiSkillEnvConfig, render_mode: str | None) -> ManiSkillLeRobotEnv:
+    return cfg.make_single_env(render_mode=render_mode)
+
+
+def _np(x) -> np.ndarray:
+    """ManiSkill returns batched torch tensors (batch 1, maybe on GPU): first element as numpy."""
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    x = np.asarray(x)
+    return x[0] if x.ndim >= 1 and x.shape[0] == 1 else x
+
+
+class ManiSkillLeRobotEnv(gym.Env):
+    """One ManiSkill3 env in LeRobot's observation/info convention (see the module docstring)."""
+
+    def __init__(self, cfg: ManiSkillEnvConfig, render_mode: str | None = "rgb_array"):
+        self.cfg = cfg
+        self.task = cfg.task
+        self.task_description = TASKS[cfg.task].description
+        self.render_mode = render_mode
+        self.metadata = {"render_modes": ["rgb_array"], "render_fps": cfg.fps}
+        self._max_episode_steps = cfg.episode_length  # read by lerobot-eval's rollout
+        self._elapsed = 0
+        self._env = self._make_maniskill_env(cfg, render_mode)
+        self.unwrapped_ms = self._env.unwrapped
+
+        low = self._env.action_space.low
+        high = self._env.action_space.high
+        self.action_space = gym.spaces.Box(
+            low=np.asarray(low, np.float32).reshape(-1)[-cfg.action_dim :],
+            high=np.asarray(high, np.float32).reshape(-1)[-cfg.action_dim :],
+            dtype=np.float32,
+        )
+        spaces: dict[str, gym.Space] = {
+            "agent_pos": gym.spaces.Box(-np.inf, np.inf, (AGENT_POS_DIM,), np.float32),
+            "environment_state": gym.spaces.Box(-np.inf, np.inf, (cfg.env_state_dim,), np.float32),
+        }
+        if cfg.image_keys:
+            shape = (cfg.observation_height, cfg.observation_width, 3)
+            spaces["pixels"] = gym.spaces.Dict(
+                {k: gym.spaces.Box(0, 255, shape, np.uint8) for k in cfg.image_keys}
+            )
+        self.observation_space = gym.spaces.Dict(spaces)
+
+    @staticmethod
+    def _make_maniskill_env(cfg: ManiSkillEnvConfig, render_mode: str | None):
+        import mani_skill.envs  # noqa: F401  (registers the tasks with gymnasium)
+
+        kwargs = dict(cfg.gym_kwargs)
+        kwargs["render_mode"] = render_mode
+        try:
+            return gym.make(cfg.task, disable_env_checker=True, **kwargs)
+        except RuntimeError as e:
+            msg = str(e)
+            if "vk::" in msg or "Vulkan" in msg or "vulkan" in msg or "render device" in msg.lower():
+                raise RuntimeError(f"{VULKAN_HELP} (SAPIEN said: {msg})") from e
+            raise
+
+    # -- privileged state (scripted experts) -------------------------------------------------------
+    def _objects(self):
+        """(moved cube actor, goal position or target cube actor) for the task."""
+        u = self.unwrapped_ms
+        if self.task == "PickCube-v1":
+            return u.cube, u.goal_site
+        if self.task == "PushCube-v1":
+            return u.obj, u.goal_region
+        return u.cubeA, u.cubeB
+
+    def privileged_state(self) -> dict[str, np.ndarray]:
+        """Simulator state the scripted experts read (world frame, quaternions wxyz, metres).
+
+        Keys: ``tcp_pos``, ``tcp_quat``, ``qpos`` (9), ``gripper_opening`` (finger gap, m), ``is_grasped``,
+        ``cube_pos``, ``cube_quat``, ``cube_half_size``; PickCube/PushCube add ``goal_pos``; StackCube
+        adds ``target_cube_pos``, ``target_cube_quat``.
+        """
+        u = self.unwrapped_ms
+        tcp = u.agent.tcp.pose
+        qpos = _np(u.agent.robot.get_qpos()).astype(np.float32)
+        cube, other = self._objects()
+        out = {
+            "tcp_pos": _np(tcp.p).astype(np.float32),
+            "tcp_quat": _np(tcp.q).astype(np.float32),
+            "qpos": qpos,
+            "gripper_opening": np.float32(qpos[-2:].sum()),
+            "is_grasped": np.bool_(_np(u.agent.is_grasping(cube))),
+            "cube_pos": _np(cube.pose.p).astype(np.float32),
+            "cube_quat": _np(cube.pose.q).astype(np.float32),
+            "cube_half_size": np.float32(0.02),
+        }
+        if self.task == "StackCube-v1":
+            out["target_cube_pos"] = _np(other.pose.p).astype(np.float32)
+            out["target_cube_quat"] = _np(other.pose.q).astype(np.float32)
+        else:
+            out["goal_pos"] = _np(other.pose.p).astype(np.float32)
+        return out
+
+    # -- observations --------------------------------------------------------------------------------
+    def _observation(self, ms_obs) -> dict[str, Any]:
+        s = self.privileged_state()
+        agent_pos = np.concatenate([s["qpos"], s["tcp_pos"], s["tcp_quat"]]).astype(np.float32)
+        if self.task == "StackCube-v1":
+            env_state = [s["cube_pos"], s["cube_quat"], s["target_cube_pos"], s["target_cube_quat"]]
+        else:
+            env_state = [s["cube_pos"], s["cube_quat"], s["goal_pos"]]
+        obs: dict[str, Any] = {
+            "agent_pos": agent_pos,
+            "environment_state": np.concatenate(env_state).astype(np.float32),
+        }
+        if self.cfg.image_keys:
+            pixels = {}
+            for cam in self.cfg.camera_names:
+                data = ms_obs["sensor_data"][cam]
+                pixels[cam] = np.ascontiguousarray(_np(data["rgb"]).astype(np.uint8))
+                if self.cfg.use_depth:
+                    pixels[f"{cam}_depth"] = self._depth_to_uint8(_np(data["depth"]))
+            obs["pixels"] = pixels
+        return obs
+
+    def _depth_to_uint8(self, depth_mm: np.ndarray) -> np.ndarray:
+        """ManiSkill depth (int16 millimetres, HxWx1) -> uint8 HxWx3 over [0, depth_max_m]."""
+        metres = depth_mm.astype(np.float32) / 1000.0
+        scaled = np.clip(metres / self.cfg.depth_max_m, 0.0, 1.0) * 255.0
+        return np.ascontiguousarray(np.repeat(np.rint(scaled).astype(np.uint8), 3, axis=-1))
+
+    # -- gym API ---------------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._elapsed = 0
+        # ManiSkill understands only its own reset options; drop LeRobot's (e.g. lerobot_new_rollout)
+        ms_options = {k: v for k, v in (options or {}).items() if k in ("env_idx", "reconfigure")}
+        ms_obs, ms_info = self._env.reset(seed=seed, options=ms_options)
+        return self._observation(ms_obs), self._info(ms_info)
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float32).reshape(self.action_space.shape)
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action contains NaN/inf: {action}")
+        ms_obs, reward, _terminated, _truncated, ms_info = self._env.step(action[None])
+        self._elapsed += 1
+        info = self._info(ms_info)
+        terminated = bool(info["is_success"]) and self.cfg.terminate_on_success
+        if "fail" in ms_info:
+            terminated = terminated or bool(_np(ms_info["fail"]))
+        truncated = self._elapsed >= self._max_episode_steps and not terminated
+        return self._observation(ms_obs), float(_np(reward)), terminated, truncated, info
+
+    @staticmethod
+    def _info(ms_info: dict) -> dict[str, Any]:
+        success = bool(_np(ms_info["success"])) if "success" in ms_info else False
+        return {"is_success": success}
+
+    def render(self) -> np.ndarray:
+        if self.render_mode != "rgb_array":
+            raise RuntimeError(
+                f"render() needs render_mode='rgb_array' (got {self.render_mode!r}); "
+                "build the env with cfg.make_single_env(render_mode='rgb_array')"
+            )
+        return np.ascontiguousarray(_np(self._env.render()).astype(np.uint8))
+
+    def close(self) -> None:
+        self._env.close()
