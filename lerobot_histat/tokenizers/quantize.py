@@ -1,0 +1,183 @@
+"""Quantizer modules: nearest-code vector quantization and lookup-free quantization.
+
+Each quantizer takes rows ``x`` ``(N, D)`` (plus optional per-row loss weights that exclude padded
+actions) and returns a :class:`QuantizerOutput`: the straight-through quantized rows (value = code,
+gradient -> ``x``), the raw code vectors (gradient -> codebook), the indices, the *unweighted* loss
+terms and cheap codebook-health statistics. Tokenizers weight and sum the terms.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from lerobot_histat.tokenizers.layers import reduce_rows, sq_norm_rows
+
+logger = logging.getLogger(__name__)
+
+CODEBOOK_INITS = ("random", "batch")
+
+
+@dataclass
+class QuantizerOutput:
+    quantized: Tensor  # (N, D) straight-through: forward value = code, backward gradient -> input
+    codes: Tensor  # (N, D) the selected code vectors themselves (gradient -> codebook)
+    indices: Tensor  # (N,) long
+    commit_loss: Tensor  # ||x - sg(q)||^2: moves the input side only
+    codebook_loss: Tensor  # ||sg(x) - q||^2: moves the codebook only (0 for LFQ)
+    usage: Tensor | None = None  # fraction of codes used by the (valid) rows of this batch
+    perplexity: Tensor | None = None  # exp(entropy of the code histogram)
+    extra_losses: dict[str, Tensor] | None = None
+
+
+def code_statistics(indices: Tensor, n_codes: int, weights: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+    """Histogram share ``(K,)``, usage fraction and perplexity of a batch of code indices (bincount:
+    no python loops, no device sync)."""
+    counts = torch.bincount(indices, weights=weights, minlength=n_codes).float()
+    share = counts / counts.sum().clamp_min(1e-12)
+    usage = (share > 0).float().mean()
+    entropy = -(share * torch.log(share.clamp_min(1e-12))).sum()
+    return share, usage, entropy.exp()
+
+
+class VectorQuantizer(nn.Module):
+    """Nearest-code (L2) vector quantization with a learned codebook (van den Oord et al. 2017).
+
+    ``j* = argmin_j ||x - z_j||^2 = argmax_j (2 x z_j^T - ||z_j||^2)``, computed with one ``addmm``.
+
+    Losses (HiST-AT eqs. 5-6): ``commit = mean_k ||x_k - sg(q_k)||^2`` (gradient into the input only)
+    and ``codebook = mean_k ||sg(x_k) - q_k||^2`` (gradient into the codebook only). The returned
+    ``quantized`` is ``x + sg(q - x)``, so gradients from downstream losses reach the input unchanged
+    (straight-through estimator).
+
+    Codebook health -- dead-code re-seeding (as HVQ): during training an exponential moving average of
+    each code's usage share is kept (``ema_usage``, decay ``ema_decay``). Before quantizing a batch,
+    every code whose EMA share fell below ``dead_code_threshold / K`` (i.e. that fraction of a uniform
+    share) is replaced by a random valid row of that batch and its EMA reset to the uniform share.
+    ``dead_code_threshold=0`` disables it. Initialisation: ``"random"`` (the paper: codebooks randomly
+    initialised, ``U(-1/K, 1/K)`` as VQ-VAE) or ``"batch"`` (codes copied from random rows of the first
+    training batch).
+    """
+
+    def __init__(self, dim: int, n_codes: int, dead_code_threshold: float = 0.05, ema_decay: float = 0.9,
+                 init: str = "random"):
+        super().__init__()
+        if init not in CODEBOOK_INITS:
+            raise ValueError(f"unknown codebook init {init!r}; choose one of {CODEBOOK_INITS}")
+        if n_codes < 2:
+            raise ValueError(f"a codebook needs at least 2 codes, got n_codes={n_codes}")
+        if not 0.0 <= ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {ema_decay}")
+        self.dim, self.n_codes = dim, n_codes
+        self.dead_code_threshold, self.ema_decay, self.init = dead_code_threshold, ema_decay, init
+        self.codebook = nn.Parameter(torch.empty(n_codes, dim).uniform_(-1.0 / n_codes, 1.0 / n_codes))
+        # EMA usage share per code; a negative value marks "not yet started" (set on first batch).
+        self.register_buffer("ema_usage", torch.full((n_codes,), -1.0))
+        self.register_buffer("initialized", torch.tensor(init == "random"))
+
+    # -- pieces, public so tokenizers can reuse them (e.g. on a codebook-sized input) ------------------
+    def nearest(self, x: Tensor) -> Tensor:
+        """Indices of the nearest codes (no gradient)."""
+        with torch.no_grad():
+            cb = self.codebook
+            scores = torch.addmm(cb.pow(2).sum(1).neg().unsqueeze(0), x, cb.t(), alpha=2.0)
+            return scores.argmax(1)
+
+    def lookup(self, indices: Tensor) -> Tensor:
+        """Code vectors for indices (gradient -> codebook)."""
+        return F.embedding(indices, self.codebook)
+
+    @torch.no_grad()
+    def _sample_rows(self, x: Tensor, weights: Tensor | None, n: int) -> Tensor:
+        probs = torch.ones(x.shape[0], device=x.device) if weights is None else weights
+        return x[torch.multinomial(probs, n, replacement=True)]
+
+    @torch.no_grad()
+    def _maintain(self, x: Tensor, weights: Tensor | None) -> None:
+        """Batch initialisation and dead-code re-seeding (training only), before quantizing."""
+        if not bool(self.initialized):
+            self.codebook.copy_(self._sample_rows(x, weights, self.n_codes))
+            self.initialized.fill_(True)
+            return
+        if self.dead_code_threshold > 0 and bool(self.ema_usage[0] >= 0):
+            dead = self.ema_usage < self.dead_code_threshold / self.n_codes
+            self.codebook.copy_(torch.where(dead[:, None], self._sample_rows(x, weights, self.n_codes),
+                                            self.codebook))
+            self.ema_usage.copy_(torch.where(dead, torch.full_like(self.ema_usage, 1.0 / self.n_codes),
+                                             self.ema_usage))
+
+    def forward(self, x: Tensor, weights: Tensor | None = None, with_stats: bool = True) -> QuantizerOutput:
+        """Quantize rows ``x`` ``(N, dim)``; ``weights`` ``(N,)`` (from ``valid_weights``) average the
+        losses over non-padded rows and keep padded rows out of the statistics and re-seeding."""
+        if self.training:
+            self._maintain(x, weights)
+        indices = self.nearest(x)
+        codes = self.lookup(indices)
+        commit = reduce_rows(sq_norm_rows(x - codes.detach()), weights)
+        codebook = reduce_rows(sq_norm_rows(x.detach() - codes), weights)
+        quantized = x + (codes - x).detach()
+        usage = perplexity = None
+        if self.training or with_stats:
+            share, usage, perplexity = code_statistics(indices, self.n_codes, weights)
+            if self.training:
+                with torch.no_grad():
+                    started = self.ema_usage >= 0
+                    ema = self.ema_decay * self.ema_usage + (1 - self.ema_decay) * share
+                    self.ema_usage.copy_(torch.where(started, ema, torch.full_like(ema, 1.0 / self.n_codes)))
+        return QuantizerOutput(quantized, codes, indices, commit, codebook, usage, perplexity)
+
+
+class LookupFreeQuantizer(nn.Module):
+    """Lookup-free quantization (Yu et al. 2024, MAGVIT-v2).
+
+    Each of the ``n_bits`` latent dimensions is quantized to its sign (``+1``/``-1``), so the implicit
+    codebook is the ``2^n_bits`` corners of the hypercube and no code vector is learned. The index is
+    ``sum_i [q_i > 0] 2^i``.
+
+    Losses: ``commit = mean ||x - sg(q)||^2``; the entropy term ``per_sample_entropy -
+    diversity_weight * codebook_entropy``, with ``p(c | x) = softmax(-||x - c||^2 / temperature)`` over
+    all ``2^n_bits`` codes: minimising the per-sample entropy makes each latent confident, maximising
+    the entropy of the batch-averaged distribution spreads the batch over the codebook. Straight-through
+    gradients as :class:`VectorQuantizer`. ``codebook_loss`` is always 0 (nothing to learn).
+    """
+
+    def __init__(self, n_bits: int = 10, temperature: float = 0.01, diversity_weight: float = 1.0):
+        super().__init__()
+        if not 1 <= n_bits <= 16:
+            raise ValueError(f"n_bits must be in [1, 16] (the entropy term enumerates 2^n_bits codes), "
+                             f"got {n_bits}")
+        self.n_bits, self.n_codes = n_bits, 2 ** n_bits
+        self.temperature, self.diversity_weight = temperature, diversity_weight
+        self.register_buffer("bit_values", 2 ** torch.arange(n_bits), persistent=False)
+        all_codes = ((torch.arange(self.n_codes)[:, None] & self.bit_values) > 0).float() * 2 - 1
+        self.register_buffer("all_codes", all_codes, persistent=False)  # (2^d, d)
+
+    def indices_to_codes(self, indices: Tensor) -> Tensor:
+        """``(...)`` long -> ``(..., n_bits)`` of +-1."""
+        return ((indices[..., None] & self.bit_values) > 0).to(torch.float32) * 2 - 1
+
+    def forward(self, x: Tensor, weights: Tensor | None = None, with_stats: bool = True) -> QuantizerOutput:
+        codes = torch.where(x > 0, 1.0, -1.0).to(x.dtype)
+        indices = ((codes > 0).long() * self.bit_values).sum(-1)
+        quantized = x + (codes - x).detach()
+        commit = reduce_rows(sq_norm_rows(x - codes), weights)  # codes carry no gradient already
+        extra: dict[str, Tensor] = {}
+        if torch.is_grad_enabled() or self.training:
+            # ||x - c||^2 = ||x||^2 - 2 x.c + d: the row constant drops out of the softmax.
+            logits = (2.0 / self.temperature) * (x @ self.all_codes.t())
+            log_p = logits.log_softmax(-1)
+            p = log_p.exp()
+            per_sample = reduce_rows(-(p * log_p).sum(-1), weights)
+            avg_p = p.mean(0) if weights is None else (p * weights[:, None]).sum(0)
+            codebook_entropy = -(avg_p * torch.log(avg_p.clamp_min(1e-12))).sum()
+            extra = {"entropy": per_sample - self.diversity_weight * codebook_entropy,
+                     "per_sample_entropy": per_sample.detach(), "codebook_entropy": codebook_entropy.detach()}
+        usage = perplexity = None
+        if self.training or with_stats:
+            _, usage, perplexity = code_statistics(indices, self.n_codes, weights)
+        return QuantizerOutput(quantized, codes, indices, commit, torch.zeros((), device=x.device),
+                               usage, perplexity, extra)
