@@ -1,0 +1,242 @@
+"""The contract every action tokenizer keeps, checked for all seven registered names.
+
+Each test is parametrised over the seven tokenizer names of the paper. A name whose module cannot be
+imported yet (the VQ family is written in parallel) is skipped with the import error as the reason;
+once the package imports, every name must be registered and every test runs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+
+import draccus
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+from torch.utils.flop_counter import FlopCounterMode
+
+NAMES = ["histat", "lipvq", "vq", "lfq", "fast", "bin", "mlp"]
+# Tokenizers whose own loss trains parameters (bin and FAST only have embedding tables that the
+# policy's loss trains; their own loss is a 0-tensor with a graph path).
+SELF_SUPERVISED = {"histat", "lipvq", "vq", "lfq", "mlp"}
+B, S, D = 4, 16, 7
+
+try:
+    import lerobot_histat.tokenizers as T
+
+    IMPORT_ERROR: str | None = None
+except ImportError as e:  # a module of the package does not exist yet
+    T = None
+    IMPORT_ERROR = f"lerobot_histat.tokenizers does not import yet: {e!r}"
+
+
+def config_class(name: str):
+    if T is None:
+        pytest.skip(IMPORT_ERROR)
+    if name not in T.REGISTRY:
+        pytest.fail(f"tokenizer {name!r} is not registered; REGISTRY has {sorted(T.REGISTRY)}")
+    return T.TokenizerConfig.get_choice_class(name)
+
+
+def smooth_actions(n_seq: int, length: int, seed: int = 0) -> torch.Tensor:
+    """Smooth, bounded 7-d trajectories ``(n_seq, length, D)`` (sums of slow sines, like arm motion)."""
+    g = torch.Generator().manual_seed(seed)
+    t = torch.linspace(0, 1, length)[None, :, None]
+    freq = torch.rand(n_seq, 1, D, generator=g) * 1.5 + 0.2
+    phase = torch.rand(n_seq, 1, D, generator=g) * 2 * math.pi
+    amp = torch.rand(n_seq, 1, D, generator=g) * 0.8 + 0.2
+    return amp * torch.sin(2 * math.pi * freq * t + phase)
+
+
+def timestamps_for(actions: torch.Tensor) -> torch.Tensor:
+    return torch.linspace(0, 1, actions.shape[1]).expand(actions.shape[0], -1).contiguous()
+
+
+def build(name: str, fit: bool = True):
+    torch.manual_seed(0)
+    cfg = config_class(name)(action_dim=D, seq_len=S)
+    tok = T.make_tokenizer(cfg)
+    if fit and tok.requires_fit:
+        episodes = smooth_actions(40, 60, seed=1)
+        tok.fit(episodes.reshape(-1, D), torch.arange(40).repeat_interleave(60))
+    return tok
+
+
+@pytest.fixture(scope="module")
+def batch():
+    acts = smooth_actions(B, S, seed=2)
+    return acts, timestamps_for(acts)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_registered_under_its_name(name):
+    cls = config_class(name)
+    assert cls().type == name
+    assert T.REGISTRY[name].config_class is cls
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_forward_shapes_dtypes_and_losses(name, batch):
+    acts, ts = batch
+    tok = build(name)
+    pad = torch.zeros(B, S, dtype=torch.bool)
+    pad[:, -3:] = True
+    out = tok(acts, ts, action_is_pad=pad)
+    assert out.embeddings.shape == (B, S, tok.embedding_dim) and out.embeddings.dtype == torch.float32
+    assert out.reconstruction.shape == (B, S, D) and out.reconstruction.dtype == torch.float32
+    if name == "mlp":
+        assert out.codes is None
+    else:
+        assert out.codes is not None and out.codes.dtype == torch.long
+        assert out.codes.shape[:2] == (B, S) and out.codes.ndim == 3
+    assert out.loss.ndim == 0 and torch.isfinite(out.loss)
+    for key, value in out.losses.items():
+        assert value.ndim == 0 and torch.isfinite(value), key
+    for key, value in out.metrics.items():
+        assert isinstance(value, float) and math.isfinite(value), key
+    assert torch.isfinite(out.embeddings).all() and torch.isfinite(out.reconstruction).all()
+
+    out.loss.backward()
+    grads = [p.grad for p in tok.parameters() if p.requires_grad and p.grad is not None]
+    if name in SELF_SUPERVISED:
+        assert out.losses, "a learned tokenizer must name its loss terms"
+        assert any(g.abs().sum() > 0 for g in grads), "the tokenizer's loss trains none of its parameters"
+    else:
+        assert float(out.loss.detach()) == 0.0
+    # The policy trains through the embeddings: a gradient must reach the tokenizer's parameters.
+    tok.zero_grad()
+    tok(acts, ts).embeddings.square().sum().backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in tok.parameters())
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_padding_is_excluded_from_losses(name, batch):
+    """Changing padded actions must not change the losses."""
+    acts, ts = batch
+    tok = build(name).eval()
+    pad = torch.zeros(B, S, dtype=torch.bool)
+    pad[:, -4:] = True
+    noisy = acts.clone()
+    noisy[:, -4:] = noisy[:, -4:] + 0.5 * torch.randn(B, 4, D, generator=torch.Generator().manual_seed(3))
+    if tok.min_seq_len > 1:  # chunk tokenizers read the padded actions of later positions' chunks
+        pytest.skip(f"{name} encodes whole chunks; only its metrics read action_is_pad")
+    a = tok(acts, ts, action_is_pad=pad)
+    b = tok(noisy, ts, action_is_pad=pad)
+    for key in a.losses:
+        assert torch.allclose(a.losses[key], b.losses[key], atol=1e-6), key
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_decode_matches_forward(name, batch):
+    acts, ts = batch
+    tok = build(name).eval()
+    with torch.no_grad():
+        out = tok(acts, ts)
+        decoded = tok.decode(out.embeddings if out.codes is None else out.codes)
+    assert decoded.shape == (B, S, D)
+    torch.testing.assert_close(decoded, out.reconstruction, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_safetensors_round_trip(name, batch, tmp_path):
+    acts, ts = batch
+    tok = build(name)
+    # One training pass first, so running statistics (EMA codebooks, ...) are not at their init.
+    tok(acts, ts).loss.backward()
+    tok.eval()
+    path = tmp_path / f"{name}.safetensors"
+    save_file({k: v.contiguous() for k, v in tok.state_dict().items()}, str(path))
+
+    torch.manual_seed(123)  # a different init, so equality can only come from the loaded weights
+    fresh = T.make_tokenizer(type(tok.config)(action_dim=D, seq_len=S)).eval()
+    if tok.requires_fit:
+        assert not fresh.is_fitted
+    fresh.load_state_dict(load_file(str(path)), strict=True)
+    assert fresh.is_fitted
+    with torch.no_grad():
+        a, b = tok(acts, ts), fresh(acts, ts)
+    torch.testing.assert_close(b.embeddings, a.embeddings, atol=0, rtol=0)
+    torch.testing.assert_close(b.reconstruction, a.reconstruction, atol=0, rtol=0)
+    if a.codes is not None:
+        assert torch.equal(a.codes, b.codes)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_draccus_choice_and_json_round_trip(name, tmp_path):
+    config_class(name)
+    default = T.TokenizerConfig.get_choice_class("histat")
+
+    @dataclass
+    class Holder:
+        tokenizer: T.TokenizerConfig = field(default_factory=default)
+
+    cfg = draccus.parse(Holder, args=[f"--tokenizer.type={name}", "--tokenizer.seq_len=30"])
+    assert type(cfg.tokenizer) is T.REGISTRY[name].config_class and cfg.tokenizer.seq_len == 30
+    # The policy config is saved as JSON by LeRobot (draccus.dump) and read back with draccus.parse.
+    encoded = json.loads(json.dumps(draccus.encode(cfg)))
+    assert encoded["tokenizer"]["type"] == name
+    assert draccus.decode(Holder, encoded) == cfg
+    path = tmp_path / "config.json"
+    with open(path, "w") as f, draccus.config_type("json"):
+        draccus.dump(cfg, f, indent=2)
+    with draccus.config_type("json"):
+        assert draccus.parse(Holder, config_path=str(path), args=[]) == cfg
+
+
+def test_draccus_selects_fast_with_vocab_size():
+    config_class("fast")
+
+    @dataclass
+    class Holder:
+        tokenizer: T.TokenizerConfig = field(default_factory=T.TokenizerConfig.get_choice_class("histat"))
+
+    cfg = draccus.parse(Holder, args=["--tokenizer.type=fast", "--tokenizer.vocab_size=256"])
+    assert type(cfg.tokenizer).__name__ == "FASTConfig" and cfg.tokenizer.vocab_size == 256
+    assert T.make_tokenizer(cfg.tokenizer).token_embedding.num_embeddings == 256 + 1
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_bad_input_raises_clear_errors(name, batch):
+    acts, ts = batch
+    tok = build(name)
+    err = T.TokenizerInputError
+    with pytest.raises(err, match="action dimension is 6"):
+        tok(acts[..., :6], ts)
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        broken = acts.clone()
+        broken[1, 2, 3] = bad
+        with pytest.raises(err, match="NaN or inf"):
+            tok(broken, ts)
+    short = tok.min_seq_len - 1
+    with pytest.raises(err, match="shorter than"):
+        tok(acts[:, :short], ts[:, :short])
+    with pytest.raises(err, match="shape"):
+        tok(acts[0], ts[0])  # no batch dimension
+    if tok.requires_fit:
+        with pytest.raises(err, match="before fitting"):
+            build(name, fit=False)(acts, ts)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_flops_per_action_covers_executed_matmuls(name):
+    """``flops_per_action`` must count at least the per-action matrix-multiply FLOPs torch actually
+    runs (so the benchmark's floor is not flattered), and training must cost more than encoding.
+
+    Encoding may also do per-batch work (HiST-AT evaluates its hierarchy once per sub-code), which
+    a per-action count leaves out by design; two batch sizes separate the two: FLOPs(N) = a N + c.
+    """
+    tok = build(name).eval()
+    enc, train = tok.flops_per_action(False), tok.flops_per_action(True)
+    assert isinstance(enc, int) and isinstance(train, int) and 0 < enc < train
+    counted = {}
+    for n_seq in (4, 12):
+        acts = smooth_actions(n_seq, S, seed=5)
+        with FlopCounterMode(display=False) as counter, torch.no_grad():
+            tok.encode(acts, timestamps_for(acts))
+        counted[n_seq * S] = counter.get_total_flops()
+    (n1, f1), (n2, f2) = sorted(counted.items())
+    per_action = (f2 - f1) / (n2 - n1)
+    assert per_action <= enc * 1.001, (
+        f"encode runs {per_action:.0f} matmul FLOPs per action, flops_per_action(False) says {enc}")
