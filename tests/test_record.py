@@ -1,0 +1,398 @@
+"""Tests of ``lerobot-histat-record`` (lerobot_histat/datasets/record.py).
+
+Most tests drive the recorder with a tiny fake env type (``histat_fake``: a point that must reach a goal,
+following the shared env convention) and its scripted expert, so they run in seconds and do not depend
+on a simulator. The last tests go through the real env configs (robosuite / ManiSkill) when installed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from lerobot.envs.configs import EnvConfig
+
+from lerobot_histat.datasets import record as rec
+
+FAKE_TASKS = {
+    "Reach-v0": ("move the dot to the goal", 2),
+    "Push-v0": ("push the dot to the goal", 2),
+    "Wide-v0": ("move the dot to the goal while ignoring the distractor", 4),
+}
+FAKE_ROBOTS = ("pointbot", "otherbot")
+FAKE_CAMERAS = ("cam0", "cam1")
+
+
+@EnvConfig.register_subclass("histat_fake")
+@dataclass
+class FakeEnvConfig(EnvConfig):
+    task: str | None = "Reach-v0"
+    fps: int = 10
+    episode_length: int = 0  # 0 = 40 steps (derived, like the real configs do)
+    obs_type: str = "state"
+    camera_names: list[str] = field(default_factory=lambda: ["cam0"])
+    observation_height: int = 16
+    observation_width: int = 16
+    use_depth: bool = False
+    robot: str = "pointbot"
+    step_sleep_s: float = 0.0  # slows the env down for the kill test
+
+    def __post_init__(self):
+        for name, value, choices in (
+            ("task", self.task, FAKE_TASKS),
+            ("robot", self.robot, FAKE_ROBOTS),
+            ("obs_type", self.obs_type, ("state", "pixels_agent_pos")),
+        ):
+            if value not in choices:
+                raise ValueError(f"unknown {name} {value!r}; valid choices: {', '.join(choices)}")
+        for cam in self.camera_names:
+            if cam not in FAKE_CAMERAS:
+                raise ValueError(f"unknown camera {cam!r}; valid choices: {', '.join(FAKE_CAMERAS)}")
+        if self.episode_length == 0:
+            self.episode_length = 40
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {}
+
+    def make_single_env(self, render_mode=None):
+        return FakeReachEnv(self)
+
+
+class FakeReachEnv(gym.Env):
+    """A dot at ``agent_pos`` moved by 2-d velocity actions; success within 0.05 of the goal."""
+
+    def __init__(self, cfg: FakeEnvConfig):
+        self.cfg = cfg
+        self.task = cfg.task
+        self.task_description = FAKE_TASKS[cfg.task][0]
+        self.metadata = {"render_fps": cfg.fps}
+        self.action_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+        self.pos = np.zeros(2, np.float32)
+        self.goal = np.zeros(2, np.float32)
+
+    def privileged_state(self):
+        return {"pos": self.pos.copy(), "goal": self.goal.copy()}
+
+    def _obs(self):
+        env_state = np.concatenate([self.goal, np.full(FAKE_TASKS[self.task][1] - 2, 0.5, np.float32)])
+        obs = {"agent_pos": self.pos.copy(), "environment_state": env_state.astype(np.float32)}
+        if self.cfg.obs_type == "pixels_agent_pos":
+            h, w = self.cfg.observation_height, self.cfg.observation_width
+            pixels = {}
+            for i, cam in enumerate(self.cfg.camera_names):
+                img = np.zeros((h, w, 3), np.uint8)
+                r = int(np.clip((self.pos[0] + 1) / 2 * (h - 1), 0, h - 1))
+                c = int(np.clip((self.pos[1] + 1) / 2 * (w - 1), 0, w - 1))
+                img[r, :, i % 3] = 255
+                img[:, c, 2] = 200
+                pixels[cam] = img
+                if self.cfg.use_depth:
+                    pixels[f"{cam}_depth"] = np.full((h, w, 1), 17 + r, np.uint8)
+            obs["pixels"] = pixels
+        return obs
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.pos = self.np_random.uniform(-0.8, 0.8, 2).astype(np.float32)
+        self.goal = self.np_random.uniform(-0.8, 0.8, 2).astype(np.float32)
+        self.t = 0
+        return self._obs(), {"is_success": False}
+
+    def step(self, action):
+        if self.cfg.step_sleep_s:
+            time.sleep(self.cfg.step_sleep_s)
+        self.pos = np.clip(self.pos + 0.1 * np.asarray(action, np.float32), -1, 1).astype(np.float32)
+        self.t += 1
+        success = bool(np.linalg.norm(self.pos - self.goal) < 0.05)
+        return self._obs(), 0.0, success, self.t >= self.cfg.episode_length, {"is_success": success}
+
+
+class FakeExpert:
+    """Heads for the goal at a random speed; every third episode is 'lazy' (stands still and fails)."""
+
+    def __init__(self, fail_after_episodes: int | None = None):
+        self.fail_after = fail_after_episodes
+        self.episodes = 0
+
+    def reset(self, env, rng):
+        self.episodes += 1
+        if self.fail_after is not None and self.episodes > self.fail_after:
+            raise RuntimeError("injected crash")
+        self.lazy = self.episodes % 3 == 0
+        self.speed = rng.uniform(0.5, 1.0)
+
+    def act(self, env):
+        s = env.privileged_state()
+        if self.lazy:
+            return np.zeros(2, np.float32)
+        delta = (s["goal"] - s["pos"]) / 0.1
+        return np.clip(delta, -self.speed, self.speed).astype(np.float32)
+
+
+def fake_expert_factory(env_type, task):
+    assert env_type == "histat_fake" and task in FAKE_TASKS
+    return FakeExpert()
+
+
+def make_cfg(root: Path, **kw) -> rec.RecordConfig:
+    env_kw = {k.removeprefix("env_"): kw.pop(k) for k in list(kw) if k.startswith("env_") and k != "env_state_pad_to"}
+    return rec.RecordConfig(env=FakeEnvConfig(**env_kw), root=str(root), repo_id="local/fake", **kw)
+
+
+def load(root: Path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset("local/fake", root=root)
+
+
+def tree_digest(root: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        h.update(str(p.relative_to(root)).encode())
+        if p.is_file():
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def _cli_main() -> None:
+    """Entry point of the subprocess in the kill test: the real CLI with the fake expert."""
+    rec._default_expert_factory = fake_expert_factory
+    rec.main()
+
+
+# -- recording --------------------------------------------------------------------------------------------
+def test_record_two_tasks_with_images_reads_back(tmp_path):
+    root = tmp_path / "ds"
+    cfg = make_cfg(root, num_episodes=3, extra_tasks=["Push-v0"], use_videos=False, seed=5,
+                   env_obs_type="pixels_agent_pos", env_camera_names=["cam0", "cam1"], env_use_depth=True)
+    reports = rec.record_dataset(cfg, expert_factory=fake_expert_factory)
+    assert [r.recorded for r in reports] == [3, 3]
+    assert sum(r.failures for r in reports) > 0, "the lazy expert episodes must have been discarded"
+
+    ds = load(root)
+    assert ds.num_episodes == 6 and ds.fps == 10
+    keys = set(ds.features)
+    for key in ("observation.state", "observation.environment_state", "action",
+                "observation.images.cam0", "observation.images.cam1",
+                "observation.images.cam0_depth", "observation.images.cam1_depth"):
+        assert key in keys
+    assert ds.meta.robot_type == "pointbot"
+    assert ds.features["observation.state"]["shape"] == (2,)
+    tasks = list(ds.meta.tasks.index)
+    assert tasks == [FAKE_TASKS["Reach-v0"][0], FAKE_TASKS["Push-v0"][0]]
+    task_idx = np.asarray(ds.hf_dataset["task_index"])
+    ep_idx = np.asarray(ds.hf_dataset["episode_index"])
+    assert set(task_idx[ep_idx < 3]) == {0} and set(task_idx[ep_idx >= 3]) == {1}
+
+    # Frame 0 of each saved episode is the observation of env.reset(seed) for the recorded seed.
+    side = json.loads((root / rec.SIDECAR).read_text())
+    seeds = side["tasks"]["Reach-v0"]["successful_seeds"]
+    assert len(seeds) == 3 and not set(seeds) & set(side["tasks"]["Reach-v0"].get("failed_seeds", []))
+    env = FakeEnvConfig(obs_type="pixels_agent_pos", camera_names=["cam0", "cam1"], use_depth=True).make_single_env()
+    for ep, seed in enumerate(seeds):
+        obs, _ = env.reset(seed=seed)
+        start = int(ds.meta.episodes[ep]["dataset_from_index"])
+        item = ds[start]
+        np.testing.assert_array_equal(item["observation.state"].numpy(), obs["agent_pos"])
+        np.testing.assert_array_equal(item["observation.environment_state"].numpy(), obs["environment_state"])
+        img = (item["observation.images.cam1"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        np.testing.assert_array_equal(img, obs["pixels"]["cam1"])
+        depth = (item["observation.images.cam0_depth"].numpy() * 255).round().astype(np.uint8)
+        assert depth.shape == (3, 16, 16) and (depth == obs["pixels"]["cam0_depth"][0, 0, 0]).all()
+    # Every saved episode ends in success: the last stored state is within one step of the goal.
+    last = ds[int(ds.meta.episodes[0]["dataset_to_index"]) - 1]
+    goal = last["observation.environment_state"].numpy()[:2]
+    assert np.linalg.norm(last["observation.state"].numpy() + 0.1 * last["action"].numpy() - goal) < 0.05
+
+
+def test_record_videos_reads_back(tmp_path):
+    root = tmp_path / "vid"
+    cfg = make_cfg(root, num_episodes=2, use_videos=True, seed=1, env_obs_type="pixels_agent_pos",
+                   env_observation_height=64, env_observation_width=64)
+    rec.record_dataset(cfg, expert_factory=fake_expert_factory)
+    ds = load(root)
+    assert ds.num_episodes == 2
+    assert ds.features["observation.images.cam0"]["dtype"] == "video"
+    item = ds[len(ds) - 1]
+    assert tuple(item["observation.images.cam0"].shape) == (3, 64, 64)
+    assert sorted(p.name for p in (root / "videos" / "observation.images.cam0").glob("*/*.mp4"))
+
+
+def test_existing_episodes_count_and_second_task_appends(tmp_path):
+    root = tmp_path / "ds"
+    rec.record_dataset(make_cfg(root, num_episodes=2), expert_factory=fake_expert_factory)
+    # Same command again: nothing to do.
+    again = rec.record_dataset(make_cfg(root, num_episodes=2), expert_factory=fake_expert_factory)
+    assert again[0].existing == 2 and again[0].recorded == 0 and again[0].attempts == 0
+    # A second task into the same root appends with a new task_index.
+    rec.record_dataset(make_cfg(root, num_episodes=2, env_task="Push-v0"), expert_factory=fake_expert_factory)
+    ds = load(root)
+    assert ds.num_episodes == 4 and len(ds.meta.tasks) == 2
+    assert sorted(set(np.asarray(ds.hf_dataset["task_index"]).tolist())) == [0, 1]
+
+
+def test_resume_after_injected_crash_does_not_repeat_seeds(tmp_path):
+    root = tmp_path / "ds"
+    crashing = FakeExpert(fail_after_episodes=3)
+    with pytest.raises(RuntimeError, match="injected crash"):
+        rec.record_dataset(make_cfg(root, num_episodes=5), expert_factory=lambda *a: crashing)
+    side = json.loads((root / rec.SIDECAR).read_text())["tasks"]["Reach-v0"]
+    n_saved = len(side.get("successful_seeds", []))
+    assert 1 <= n_saved <= 3 and load(root).num_episodes == n_saved
+    tried_before = list(side["seeds_tried"])
+
+    reports = rec.record_dataset(make_cfg(root, num_episodes=5), expert_factory=fake_expert_factory)
+    assert reports[0].existing == n_saved and reports[0].total == 5
+    side = json.loads((root / rec.SIDECAR).read_text())["tasks"]["Reach-v0"]
+    assert side["seeds_tried"][: len(tried_before)] == tried_before
+    assert len(set(side["seeds_tried"])) == len(side["seeds_tried"])
+    ds = load(root)
+    assert ds.num_episodes == 5 and len(ds) == int(ds.meta.episodes[4]["dataset_to_index"])
+
+
+def test_kill_9_mid_recording_then_resume(tmp_path):
+    """A real interruption: the CLI in a subprocess is SIGKILLed after >= 2 saved episodes."""
+    root = tmp_path / "ds"
+    args = ["--env.type=histat_fake", "--env.step_sleep_s=0.01", f"--root={root}", "--repo_id=local/fake",
+            "--num_episodes=30", "--use_videos=false"]
+    code = f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import test_record; test_record._cli_main()"
+    proc = subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    deadline = time.time() + 90
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            if len(list((root / "meta" / "episodes").glob("*/*.parquet"))) >= 3:
+                break
+            time.sleep(0.05)
+        time.sleep(0.13)  # land somewhere inside a later episode (or its save)
+        assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert 2 <= info["total_episodes"] < 30
+
+    reports = rec.record_dataset(make_cfg(root, num_episodes=6), expert_factory=fake_expert_factory)
+    assert reports[0].total >= 6
+    ds = load(root)
+    assert ds.num_episodes == reports[0].total
+    assert len(ds) == int(ds.meta.episodes[ds.num_episodes - 1]["dataset_to_index"])
+    assert np.asarray(ds.hf_dataset["episode_index"]).max() == ds.num_episodes - 1
+    side = json.loads((root / rec.SIDECAR).read_text())["tasks"]["Reach-v0"]
+    assert len(set(side["seeds_tried"])) == len(side["seeds_tried"])
+
+
+def test_repair_rolls_back_info_written_ahead(tmp_path):
+    """The narrow window where info.json counts an episode whose metadata row never got written."""
+    root = tmp_path / "ds"
+    rec.record_dataset(make_cfg(root, num_episodes=2), expert_factory=fake_expert_factory)
+    info_path = root / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    good = dict(info)
+    info["total_episodes"] += 1
+    info["total_frames"] += 17
+    info_path.write_text(json.dumps(info))
+    (root / "meta" / "episodes" / "chunk-000" / "file-099.parquet").write_bytes(b"PAR1 truncated")
+    actions = rec.recover_interrupted(root)
+    assert any("rolled info.json back" in a for a in actions)
+    assert any("unreadable episode metadata" in a for a in actions)
+    repaired = json.loads(info_path.read_text())
+    assert repaired["total_episodes"] == good["total_episodes"] and repaired["total_frames"] == good["total_frames"]
+    assert list((root / rec.INTERRUPTED_DIR).rglob("file-099.parquet")), "the broken file is set aside, not deleted"
+    assert load(root).num_episodes == 2
+    assert rec.recover_interrupted(root) == []
+
+
+# -- bad input ---------------------------------------------------------------------------------------------
+def test_root_with_different_dataset_is_refused_untouched(tmp_path):
+    root = tmp_path / "ds"
+    rec.record_dataset(make_cfg(root, num_episodes=1), expert_factory=fake_expert_factory)
+    before = tree_digest(root)
+    with pytest.raises(rec.DatasetMismatchError, match="robot_type"):
+        rec.record_dataset(make_cfg(root, num_episodes=2, env_robot="otherbot"), expert_factory=fake_expert_factory)
+    with pytest.raises(rec.DatasetMismatchError, match="observation.images.cam0"):
+        rec.record_dataset(make_cfg(root, num_episodes=2, env_obs_type="pixels_agent_pos"),
+                           expert_factory=fake_expert_factory)
+    with pytest.raises(rec.DatasetMismatchError, match="fps"):
+        rec.record_dataset(make_cfg(root, num_episodes=2, env_fps=20), expert_factory=fake_expert_factory)
+    assert tree_digest(root) == before
+
+
+def test_non_dataset_folder_is_refused_untouched(tmp_path):
+    root = tmp_path / "stuff"
+    root.mkdir()
+    (root / "notes.txt").write_text("keep me")
+    with pytest.raises(ValueError, match="holds no LeRobotDataset"):
+        rec.record_dataset(make_cfg(root, num_episodes=1), expert_factory=fake_expert_factory)
+    assert [p.name for p in root.iterdir()] == ["notes.txt"]
+
+
+def test_tasks_with_different_features_need_padding(tmp_path):
+    root = tmp_path / "ds"
+    with pytest.raises(rec.DatasetMismatchError, match="env_state_pad_to"):
+        rec.record_dataset(make_cfg(root, num_episodes=1, extra_tasks=["Wide-v0"]), expert_factory=fake_expert_factory)
+    assert not root.exists()
+    rec.record_dataset(make_cfg(root, num_episodes=1, extra_tasks=["Wide-v0"], env_state_pad_to=4),
+                       expert_factory=fake_expert_factory)
+    ds = load(root)
+    assert ds.features["observation.environment_state"]["shape"] == (4,)
+    es = np.stack(ds.hf_dataset["observation.environment_state"])
+    ep = np.asarray(ds.hf_dataset["episode_index"])
+    assert (es[ep == 0, 2:] == 0).all() and (es[ep == 1, 2:] == 0.5).all()
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--env.task=Nope-v0"], "valid choices: Reach-v0"),
+        (["--env.robot=R2D2"], "valid choices: pointbot"),
+        (["--env.camera_names=[cam9]"], "unknown camera 'cam9'"),
+        (["--extra_tasks=[Nope-v0]"], "unknown task 'Nope-v0'"),
+    ],
+)
+def test_cli_bad_env_options_fail_clearly_and_write_nothing(tmp_path, monkeypatch, capsys, argv, message):
+    root = tmp_path / "ds"
+    monkeypatch.setattr(sys, "argv", ["lerobot-histat-record", "--env.type=histat_fake", f"--root={root}", *argv])
+    monkeypatch.setattr(rec, "_default_expert_factory", fake_expert_factory)
+    with pytest.raises((ValueError, SystemExit)) as err:
+        rec.main()
+    text = str(err.value) + capsys.readouterr().err
+    assert message in text
+    assert not root.exists()
+
+
+def _real_env_config(env_type: str):
+    try:
+        import lerobot_histat.envs  # noqa: F401
+    except ImportError as e:
+        pytest.skip(f"env types not importable yet: {e}")
+    return EnvConfig.get_choice_class(env_type)
+
+
+@pytest.mark.parametrize(
+    "env_type, kwargs, message",
+    [
+        ("robosuite", {"task": "NoSuchTask"}, "valid"),
+        ("robosuite", {"robot": "R2D2"}, "valid"),
+        ("robosuite", {"obs_type": "pixels_agent_pos", "camera_names": ["no_such_cam"]}, "valid"),
+        ("maniskill", {"task": "NoSuchTask-v1"}, "valid choices"),
+        ("maniskill", {"obs_type": "pixels_agent_pos", "camera_names": ["no_such_cam"]}, "valid choices"),
+    ],
+)
+def test_real_env_configs_reject_bad_options(env_type, kwargs, message):
+    cls = _real_env_config(env_type)
+    with pytest.raises(ValueError, match=message):
+        cls(**kwargs)
