@@ -1,0 +1,295 @@
+"""Scripted experts for ManiSkill3 PickCube-v1, PushCube-v1 and StackCube-v1 (Panda, end-effector control).
+
+Each expert is a small phase machine over way-points computed, every step, from
+``env.privileged_state()`` (TCP pose, cube poses, goal), so it is closed-loop: a cube that slips or
+moves is re-targeted, and a failed grasp is retried. Actions are for ManiSkill's normalised
+``pd_ee_delta_pose`` controller (7-d: xyz delta, XYZ-Euler rotation delta, gripper; each in [-1, 1]
+and scaled by the controller to +-0.1 m / +-0.1 rad per step) or ``pd_ee_delta_pos`` (4-d, no
+rotation).
+
+Variety between demonstrations comes from the ``rng`` handed to ``reset``: top speed, approach
+height, grasp depth, small xy offsets, waiting times and push stand-off all change per episode, so
+recorded trajectories of the same seed differ in timing and path, not only in the initial state.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from lerobot_histat.experts.base import ScriptedExpert, register_expert
+
+logger = logging.getLogger(__name__)
+
+POS_SCALE = 0.1  # metres per unit action (pd_ee_delta_pose / pd_ee_delta_pos normalised limits)
+ROT_SCALE = 0.1  # radians per unit action
+GRIPPER_OPEN, GRIPPER_CLOSED = 1.0, -1.0
+SUPPORTED_CONTROL_MODES = ("pd_ee_delta_pose", "pd_ee_delta_pos")
+
+
+def _quat_wxyz_to_rotation(q: np.ndarray):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat([q[1], q[2], q[3], q[0]])
+
+
+def _yaw(q_wxyz: np.ndarray) -> float:
+    """Heading of the frame's x axis in the world xy plane."""
+    m = _quat_wxyz_to_rotation(q_wxyz).as_matrix()
+    return math.atan2(m[1, 0], m[0, 0])
+
+
+def _closest_symmetric_yaw(target: float, current: float, period: float = math.pi / 2) -> float:
+    """The yaw equal to ``target`` modulo ``period`` (a cube's symmetry) nearest to ``current``."""
+    return current + (target - current + period / 2) % period - period / 2
+
+
+class ManiSkillCubeExpert(ScriptedExpert):
+    """Shared motion primitives: move the TCP towards a point with a yaw, and command the gripper."""
+
+    def __init__(self, max_retries: int = 3):
+        self.max_retries = max_retries
+
+    # -- episode set-up -----------------------------------------------------------------------------
+    def reset(self, env, rng: np.random.Generator) -> None:
+        mode = getattr(getattr(env, "cfg", None), "control_mode", "pd_ee_delta_pose")
+        if mode not in SUPPORTED_CONTROL_MODES:
+            raise ValueError(
+                f"{type(self).__name__} drives end-effector deltas; control_mode {mode!r} is not supported. "
+                f"Use --env.control_mode one of {SUPPORTED_CONTROL_MODES}."
+            )
+        self.use_rotation = mode == "pd_ee_delta_pose"
+        self.action_dim = int(np.prod(env.action_space.shape))
+        self.rng = rng
+        # Per-demonstration variety (why: ICRT prompts should not be copies of one trajectory).
+        self.speed = float(rng.uniform(0.45, 0.9))  # cap on the position action's norm
+        self.approach_height = float(rng.uniform(0.05, 0.10))
+        self.grasp_dz = float(rng.uniform(-0.006, 0.002))  # TCP height relative to the cube centre
+        self.xy_jitter = rng.uniform(-0.004, 0.004, size=2)
+        self.grasp_wait = int(rng.integers(3, 7))
+        self.settle_wait = int(rng.integers(2, 5))
+        self.phase = "approach"
+        self.phase_steps = 0
+        self.retries = 0
+        self.yaw_target: float | None = None
+
+    def _set_phase(self, phase: str) -> None:
+        logger.debug("%s: %s -> %s", type(self).__name__, self.phase, phase)
+        self.phase = phase
+        self.phase_steps = 0
+
+    # -- low-level control --------------------------------------------------------------------------
+    def _action(self, s: dict, target_pos: np.ndarray, grip: float, yaw: float | None = None,
+                speed: float | None = None) -> np.ndarray:
+        """Proportional step towards ``target_pos`` (norm capped at ``speed``) and ``yaw`` (TCP pointing down)."""
+        speed = self.speed if speed is None else speed
+        pos = (np.asarray(target_pos, np.float64) - s["tcp_pos"]) / POS_SCALE
+        norm = float(np.linalg.norm(pos))
+        if norm > speed:
+            pos *= speed / norm
+        action = np.zeros(self.action_dim, np.float32)
+        action[:3] = pos
+        if self.use_rotation:
+            action[3:6] = self._rotation_action(s["tcp_quat"], yaw)
+        action[-1] = grip
+        return np.clip(action, -1.0, 1.0)
+
+    @staticmethod
+    def _rotation_action(tcp_quat: np.ndarray, yaw: float | None) -> np.ndarray:
+        """Delta rotation (XYZ Euler, normalised) taking the TCP to "pointing down with heading yaw"."""
+        from scipy.spatial.transform import Rotation
+
+        current = _quat_wxyz_to_rotation(tcp_quat)
+        heading = _yaw(tcp_quat) if yaw is None else yaw
+        desired = Rotation.from_euler("z", heading) * Rotation.from_euler("x", math.pi)
+        # Measured on ManiSkill 3.0.1 (Panda, pd_ee_delta_pose, TCP pointing down): a positive command on
+        # each axis turns the TCP *negatively* about the same world axis (+z lowers the world yaw, +x the
+        # world roll), so the command is the negated world-frame error.
+        err = -(desired * current.inv()).as_rotvec()
+        angle = float(np.linalg.norm(err))
+        if angle > ROT_SCALE:
+            err *= ROT_SCALE / angle
+        return Rotation.from_rotvec(err).as_euler("XYZ") / ROT_SCALE
+
+    def _grasp_yaw(self, s: dict, cube_quat: np.ndarray) -> float:
+        return _closest_symmetric_yaw(_yaw(cube_quat), _yaw(s["tcp_quat"]))
+
+    # -- shared pick phases -----------------------------------------------------------------------------
+    def _pick(self, s: dict) -> np.ndarray | None:
+        """Approach, descend, close, lift. Returns an action, or ``None`` once the cube is held and lifted."""
+        cube = s["cube_pos"]
+        if self.phase in ("approach", "descend") or self.yaw_target is None:
+            self.yaw_target = self._grasp_yaw(s, s["cube_quat"])
+        above = cube + np.array([*self.xy_jitter, self.approach_height])
+        grasp_at = cube + np.array([*self.xy_jitter, self.grasp_dz])
+        err_xy = float(np.linalg.norm(s["tcp_pos"][:2] - above[:2]))
+
+        if self.phase == "approach":
+            yaw_ok = not self.use_rotation or abs(self.yaw_target - _yaw(s["tcp_quat"])) < 0.05
+            if err_xy < 0.006 and abs(s["tcp_pos"][2] - above[2]) < 0.02 and yaw_ok:
+                self._set_phase("descend")
+            else:
+                return self._action(s, above, GRIPPER_OPEN, self.yaw_target)
+        if self.phase == "descend":
+            self.phase_steps += 1
+            close_enough = np.linalg.norm(s["tcp_pos"] - grasp_at) < 0.006
+            # stalled a little above the target (fingers on the table): close anyway
+            stalled = self.phase_steps > 20 and np.linalg.norm(s["tcp_pos"][:2] - grasp_at[:2]) < 0.008
+            if close_enough or stalled:
+                self._set_phase("close")
+            else:
+                # descend slower than we travel (why: avoid knocking the cube)
+                return self._action(s, grasp_at, GRIPPER_OPEN, self.yaw_target, speed=min(self.speed, 0.5))
+        if self.phase == "close":
+            if self.phase_steps >= self.grasp_wait and s["gripper_opening"] < 0.043:
+                if bool(s["is_grasped"]):
+                    self._set_phase("lift")
+                elif self.phase_steps > self.grasp_wait + 6:
+                    return self._retry(s)
+            self.phase_steps += 1
+            return self._action(s, grasp_at, GRIPPER_CLOSED, self.yaw_target, speed=0.3)
+        if self.phase == "lift" and not bool(s["is_grasped"]):
+            return self._retry(s)
+        return None
+
+    def _retry(self, s: dict) -> np.ndarray:
+        self.retries += 1
+        if self.retries > self.max_retries:
+            self._set_phase("give_up")
+        else:
+            logger.debug("grasp missed; retry %d", self.retries)
+            self._set_phase("approach")
+        up = s["tcp_pos"] + np.array([0.0, 0.0, 0.05])
+        return self._action(s, up, GRIPPER_OPEN, self.yaw_target)
+
+    def _hold(self, s: dict, grip: float) -> np.ndarray:
+        return self._action(s, s["tcp_pos"], grip, self.yaw_target)
+
+
+@register_expert
+class PickCubeExpert(ManiSkillCubeExpert):
+    """Grasp the cube (yaw-aligned top grasp) and carry it to the goal point, then hold still."""
+
+    tasks = (("maniskill", "PickCube-v1"),)
+
+    def act(self, env) -> np.ndarray:
+        s = env.privileged_state()
+        if self.phase == "give_up":
+            return self._hold(s, GRIPPER_OPEN)
+        action = self._pick(s)
+        if action is not None:
+            return action
+        # Carry: move the TCP by the cube-to-goal error (closed loop on the cube, not the TCP).
+        cube_to_goal = s["goal_pos"] - s["cube_pos"]
+        dist = float(np.linalg.norm(cube_to_goal))
+        if self.phase == "lift":
+            self._set_phase("carry")
+        if self.phase == "carry" and dist < 0.006:
+            self._set_phase("settle")
+        if self.phase == "settle":
+            # near the goal: slow so the arm comes to rest (success needs a static robot)
+            return self._action(s, s["tcp_pos"] + cube_to_goal, GRIPPER_CLOSED, self.yaw_target, speed=0.1)
+        return self._action(s, s["tcp_pos"] + cube_to_goal, GRIPPER_CLOSED, self.yaw_target)
+
+
+@register_expert
+class StackCubeExpert(ManiSkillCubeExpert):
+    """Pick the red cube, carry it above the green cube, lower it on top, release and back off."""
+
+    tasks = (("maniskill", "StackCube-v1"),)
+
+    def reset(self, env, rng: np.random.Generator) -> None:
+        super().reset(env, rng)
+        self.carry_height = float(rng.uniform(0.05, 0.09))  # clearance of the held cube over the target
+        self.release_wait = int(rng.integers(3, 6))
+
+    def act(self, env) -> np.ndarray:
+        s = env.privileged_state()
+        if self.phase == "give_up":
+            return self._hold(s, GRIPPER_OPEN)
+        if self.phase not in ("release", "retreat"):
+            action = self._pick(s)
+            if action is not None:
+                return action
+        cube, target = s["cube_pos"], s["target_cube_pos"]
+        on_top = target + np.array([0.0, 0.0, 2 * float(s["cube_half_size"]) + 0.002])
+        above = on_top + np.array([0.0, 0.0, self.carry_height])
+        tcp_offset = s["tcp_pos"] - cube  # carry the cube, not the TCP, to the way-point
+        if self.phase == "lift":
+            self._set_phase("carry")
+        if self.phase == "carry":
+            if np.linalg.norm(cube[:2] - above[:2]) < 0.005 and abs(cube[2] - above[2]) < 0.015:
+                self._set_phase("lower")
+            else:
+                # rise first, then travel (why: do not sweep the held cube into the target cube)
+                waypoint = above.copy()
+                if cube[2] < above[2] - 0.02:
+                    waypoint[:2] = cube[:2] + 0.3 * (above[:2] - cube[:2])
+                return self._action(s, waypoint + tcp_offset, GRIPPER_CLOSED, self.yaw_target)
+        if self.phase == "lower":
+            if abs(cube[2] - on_top[2]) < 0.004 and np.linalg.norm(cube[:2] - on_top[:2]) < 0.006:
+                self._set_phase("release")
+            else:
+                return self._action(s, on_top + tcp_offset, GRIPPER_CLOSED, self.yaw_target, speed=0.25)
+        if self.phase == "release":
+            self.phase_steps += 1
+            if self.phase_steps > self.release_wait and s["gripper_opening"] > 0.06:
+                self._set_phase("retreat")
+            return self._hold(s, GRIPPER_OPEN)
+        # retreat: straight up with an open gripper, then stay
+        up = np.array([s["tcp_pos"][0], s["tcp_pos"][1], target[2] + 0.15])
+        return self._action(s, up, GRIPPER_OPEN, self.yaw_target, speed=0.3)
+
+
+@register_expert
+class PushCubeExpert(ManiSkillCubeExpert):
+    """Closed gripper behind the cube, low, then push along the cube-to-goal line until inside the target."""
+
+    tasks = (("maniskill", "PushCube-v1"),)
+
+    def reset(self, env, rng: np.random.Generator) -> None:
+        super().reset(env, rng)
+        self.standoff = float(rng.uniform(0.015, 0.03))  # gap behind the cube before pushing
+        self.push_height = float(rng.uniform(0.012, 0.02))  # TCP height while pushing
+        self.stop_radius = float(rng.uniform(0.02, 0.05))  # stop once the cube is this close to the goal
+        self.phase = "behind"
+
+    def act(self, env) -> np.ndarray:
+        s = env.privileged_state()
+        cube, goal = s["cube_pos"], s["goal_pos"]
+        half = float(s["cube_half_size"])
+        to_goal = goal[:2] - cube[:2]
+        dist = float(np.linalg.norm(to_goal))
+        direction = to_goal / max(dist, 1e-6)
+        # Fingers side by side across the push direction (a wider pusher).
+        yaw = _closest_symmetric_yaw(math.atan2(direction[1], direction[0]), _yaw(s["tcp_quat"]), math.pi)
+        behind_xy = cube[:2] - direction * (half + self.standoff + 0.01) + self.xy_jitter * 0.5
+        behind_high = np.array([*behind_xy, self.push_height + self.approach_height])
+        behind_low = np.array([*behind_xy, self.push_height])
+
+        if self.phase == "behind":
+            if np.linalg.norm(s["tcp_pos"][:2] - behind_xy) < 0.006:
+                self._set_phase("lower")
+            else:
+                return self._action(s, behind_high, GRIPPER_CLOSED, yaw)
+        if self.phase == "lower":
+            if abs(s["tcp_pos"][2] - self.push_height) < 0.006:
+                self._set_phase("push")
+            else:
+                return self._action(s, behind_low, GRIPPER_CLOSED, yaw, speed=0.5)
+        if self.phase == "push":
+            if dist < self.stop_radius:
+                self._set_phase("done")
+            else:
+                # Aim the TCP at the point behind the cube's centre on the goal line, shifted forward: the
+                # cube is pushed along the line while lateral drift is corrected.
+                lateral = cube[:2] - direction * (half + 0.005) - s["tcp_pos"][:2]
+                lateral -= direction * float(np.dot(lateral, direction))
+                target = np.array([*(s["tcp_pos"][:2] + direction * 0.05 + 1.5 * lateral), self.push_height])
+                if float(np.linalg.norm(s["tcp_pos"][:2] - (cube[:2] - direction * (half + 0.005)))) > 0.04:
+                    self._set_phase("behind")  # lost contact far behind/aside the cube: re-approach
+                return self._action(s, target, GRIPPER_CLOSED, yaw, speed=min(self.speed, 0.4))
+        up = np.array([s["tcp_pos"][0], s["tcp_pos"][1], self.push_height + 0.05])
+        return self._action(s, up, GRIPPER_CLOSED, yaw, speed=0.3)
