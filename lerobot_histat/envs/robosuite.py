@@ -1,0 +1,467 @@
+"""``--env.type=robosuite``: robosuite (MuJoCo) manipulation tasks as a LeRobot env type.
+
+The paper records its pick-cube and stack-cube tasks with a UR5e in RoboCasa, which is built on
+robosuite; robosuite's own ``Lift`` and ``Stack`` are those two tasks without the kitchen assets
+(which cannot be fetched here). Any other registered robosuite single-arm task can be named too,
+for users who bring their own demonstrations (there are scripted experts only for Lift and Stack).
+
+Observation, in LeRobot's convention (``lerobot.envs.utils.preprocess_observation`` maps
+``agent_pos`` -> ``observation.state``, ``environment_state`` -> ``observation.environment_state``,
+``pixels/<cam>`` -> ``observation.images.<cam>``):
+
+* ``agent_pos`` float32 = ``[eef_pos (3), eef_quat (4, xyzw, robosuite's ``robot0_eef_quat``),
+  gripper_qpos (G), joint_pos (J)]``; Panda: G=2, J=7 -> 16-d; UR5e: G=6, J=6 -> 19-d.
+* ``environment_state`` float32 = robosuite's ``object-state`` observable (object poses and
+  gripper-to-object vectors; Lift 10-d, Stack 23-d), privileged like pusht's / aloha's.
+* ``pixels`` (``obs_type="pixels_agent_pos"`` only): ``{cam: uint8 HxWx3}``, upright (robosuite
+  renders with OpenGL's bottom-left origin; we flip). With ``use_depth`` also
+  ``{f"{cam}_depth": uint8 HxWx3}``: metric depth clipped to ``[0, depth_max_m]`` and scaled to
+  0..255, the one channel repeated three times so that it can be stored as video and fed to
+  RGB backbones (ResNet) unchanged. ``metric = value / 255 * depth_max_m``.
+
+Action: robosuite's own action vector, Box(-1, 1). With the default ``control_mode="OSC_POSE"``
+that is 7-d: a delta end-effector position (x 0.05 m) and axis-angle rotation (x 0.5 rad) in the
+robot-base frame, then the gripper (-1 open, +1 close).
+
+``info["is_success"]`` is ``env._check_success()`` after every step; an episode terminates on
+success (``terminate_on_success``) and is truncated after ``episode_length`` steps.
+
+robosuite is imported lazily (inside functions) so that registering this env type with LeRobot
+costs nothing; only Lift/Stack dimensions are known without importing it, other tasks are probed
+once by building the env.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import logging
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+
+logger = logging.getLogger(__name__)
+
+#: Robots we support, with (gripper qpos dims, arm joints) -> agent_pos = 3 + 4 + G + J.
+ROBOT_DIMS: dict[str, tuple[int, int]] = {"Panda": (2, 7), "UR5e": (6, 6)}
+#: Part controllers for the arm (robosuite's ``ALL_PART_CONTROLLERS`` minus torque control).
+CONTROL_MODES: tuple[str, ...] = ("OSC_POSE", "OSC_POSITION", "IK_POSE", "JOINT_POSITION", "JOINT_VELOCITY")
+#: Cameras of robosuite's table-top arena with a single robot (checked again on the built model).
+TABLETOP_CAMERAS: tuple[str, ...] = (
+    "frontview",
+    "birdview",
+    "agentview",
+    "sideview",
+    "robot0_robotview",
+    "robot0_eye_in_hand",
+)
+#: Size of robosuite's ``object-state`` for the tasks we know without building the env.
+KNOWN_OBJECT_STATE_DIMS: dict[str, int] = {"Lift": 10, "Stack": 23}
+#: Default horizons (control steps at 20 Hz) when ``episode_length`` is not given.
+DEFAULT_EPISODE_LENGTHS: dict[str, int] = {"Lift": 200, "Stack": 300}
+FALLBACK_EPISODE_LENGTH = 500
+TASK_DESCRIPTIONS: dict[str, str] = {
+    "Lift": "pick up the red cube and lift it",
+    "Stack": "pick up the red cube and stack it on the green cube",
+    "Door": "open the door",
+    "Wipe": "wipe the markings off the table",
+    "ToolHang": "hang the tool on the stand",
+    "PickPlace": "put each object into its bin",
+    "PickPlaceCan": "put the can into its bin",
+    "PickPlaceMilk": "put the milk carton into its bin",
+    "PickPlaceBread": "put the bread into its bin",
+    "PickPlaceCereal": "put the cereal box into its bin",
+    "NutAssembly": "fit each nut onto its peg",
+    "NutAssemblySquare": "fit the square nut onto the square peg",
+    "NutAssemblyRound": "fit the round nut onto the round peg",
+}
+ACTION_DIMS_BY_MODE = {"OSC_POSE": 6, "IK_POSE": 6, "OSC_POSITION": 3}  # joint modes: J
+
+
+def _robosuite():
+    """Import robosuite with an offscreen GL backend chosen (EGL unless the user set one)."""
+    # MuJoCo picks its GL backend when first imported; EGL works on this machine kind with Mesa's
+    # software rasteriser, and on GPU machines with the vendor driver. OSMesa is the fallback.
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
+        os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+    # robosuite logs a warning about a missing private macro file at import; it is harmless.
+    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
+    import robosuite
+
+    return robosuite
+
+
+def registered_tasks() -> list[str]:
+    """Names of robosuite's registered single-arm environments."""
+    robosuite = _robosuite()
+    return sorted(t for t in robosuite.ALL_ENVIRONMENTS if not t.startswith("TwoArm"))
+
+
+def validate_task(task: str) -> None:
+    if task in KNOWN_OBJECT_STATE_DIMS:
+        return
+    tasks = registered_tasks()
+    if task not in tasks:
+        raise ValueError(
+            f"unknown robosuite task {task!r}; valid choices: {', '.join(tasks)} "
+            "(scripted experts exist for Lift and Stack; two-arm tasks are not supported)"
+        )
+
+
+@functools.lru_cache(maxsize=32)
+def probe_object_state_dim(task: str, robot: str) -> int:
+    """Build a state-only env once to read the size of its ``object-state`` observable."""
+    robosuite = _robosuite()
+    env = robosuite.make(
+        task,
+        robots=robot,
+        has_renderer=False,
+        has_offscreen_renderer=False,
+        use_camera_obs=False,
+        ignore_done=True,
+    )
+    try:
+        return int(env.reset()["object-state"].shape[0])
+    finally:
+        env.close()
+
+
+def controller_config(robot: str, control_mode: str) -> dict:
+    """robosuite composite controller config: the robot's default with the arm's part controller
+    replaced by ``control_mode`` (robosuite 1.5 moved controllers into composite configs)."""
+    import copy
+
+    _robosuite()
+    from robosuite.controllers import load_composite_controller_config, load_part_controller_config
+
+    cfg = load_composite_controller_config(robot=robot)
+    if control_mode != "OSC_POSE":  # OSC_POSE is already the default of Panda's and UR5e's configs
+        arm = copy.deepcopy(cfg["body_parts"]["arms"]["right"])
+        part = load_part_controller_config(default_controller=control_mode)
+        part["gripper"] = arm.get("gripper", {"type": "GRIP"})
+        cfg["body_parts"]["arms"]["right"] = part
+    return cfg
+
+
+@contextlib.contextmanager
+def _seeded_global_numpy(seed: int):
+    """robosuite 1.5 samples object placements and joint noise from numpy's *global* RNG; seed it
+    for the reset and restore it afterwards so that we do not perturb anyone else's randomness."""
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
+@EnvConfig.register_subclass("robosuite")
+@dataclass
+class RobosuiteEnvConfig(EnvConfig):
+    """robosuite task as a LeRobot env (``--env.type=robosuite --env.task=Lift --env.robot=UR5e``)."""
+
+    task: str = "Lift"
+    robot: str = "Panda"
+    fps: int = 20  # robosuite's control frequency
+    episode_length: int | None = None  # None: 200 for Lift, 300 for Stack, 500 otherwise
+    obs_type: str = "pixels_agent_pos"  # "state" | "pixels_agent_pos"
+    camera_names: list[str] = field(default_factory=lambda: ["agentview", "robot0_eye_in_hand"])
+    observation_height: int = 64
+    observation_width: int = 64
+    use_depth: bool = False
+    depth_max_m: float = 2.0  # depth images map [0, depth_max_m] metres to 0..255
+    control_mode: str = "OSC_POSE"
+    render_size: int = 256  # square frames from env.render() (videos)
+    render_camera: str = "frontview"
+    render_mode: str = "rgb_array"
+    terminate_on_success: bool = True
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.robot not in ROBOT_DIMS:
+            raise ValueError(f"unknown robot {self.robot!r}; valid choices: {', '.join(ROBOT_DIMS)}")
+        if self.control_mode not in CONTROL_MODES:
+            raise ValueError(
+                f"unknown control_mode {self.control_mode!r}; valid choices: {', '.join(CONTROL_MODES)}"
+            )
+        if self.obs_type not in ("state", "pixels_agent_pos"):
+            raise ValueError(f"unknown obs_type {self.obs_type!r}; valid choices: state, pixels_agent_pos")
+        if isinstance(self.camera_names, str):  # allow "--env.camera_names=a,b" style input
+            self.camera_names = [c.strip() for c in self.camera_names.split(",") if c.strip()]
+        validate_task(self.task)
+        if self.task in KNOWN_OBJECT_STATE_DIMS:  # other tasks' cameras are checked on the built model
+            self._check_cameras(TABLETOP_CAMERAS)
+        if self.obs_type == "pixels_agent_pos" and not self.camera_names:
+            raise ValueError("obs_type='pixels_agent_pos' needs at least one camera in camera_names")
+        if self.episode_length is None:
+            self.episode_length = DEFAULT_EPISODE_LENGTHS.get(self.task, FALLBACK_EPISODE_LENGTH)
+        if self.episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
+
+        gripper_dims, joints = ROBOT_DIMS[self.robot]
+        self.features = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(self.action_dim,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(3 + 4 + gripper_dims + joints,)),
+            "environment_state": PolicyFeature(type=FeatureType.ENV, shape=(self.object_state_dim,)),
+        }
+        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE, "environment_state": OBS_ENV_STATE}
+        if self.obs_type == "pixels_agent_pos":
+            shape = (self.observation_height, self.observation_width, 3)
+            for key in self.image_keys:
+                self.features[f"pixels/{key}"] = PolicyFeature(type=FeatureType.VISUAL, shape=shape)
+                self.features_map[f"pixels/{key}"] = f"{OBS_IMAGES}.{key}"
+
+    def _check_cameras(self, valid: tuple[str, ...] | list[str]) -> None:
+        bad = [c for c in self.camera_names + [self.render_camera] if c not in valid]
+        if bad:
+            raise ValueError(
+                f"unknown camera(s) {bad} for robosuite task {self.task!r}; valid choices: {', '.join(valid)}"
+            )
+
+    @property
+    def image_keys(self) -> list[str]:
+        """Keys under ``pixels``: each camera, then ``<cam>_depth`` per camera when ``use_depth``."""
+        keys = list(self.camera_names)
+        if self.use_depth:
+            keys += [f"{c}_depth" for c in self.camera_names]
+        return keys
+
+    @property
+    def action_dim(self) -> int:
+        _, joints = ROBOT_DIMS[self.robot]
+        return ACTION_DIMS_BY_MODE.get(self.control_mode, joints) + 1  # + gripper
+
+    @property
+    def object_state_dim(self) -> int:
+        if self.task in KNOWN_OBJECT_STATE_DIMS:
+            return KNOWN_OBJECT_STATE_DIMS[self.task]
+        return probe_object_state_dim(self.task, self.robot)
+
+    @property
+    def task_description(self) -> str:
+        return TASK_DESCRIPTIONS.get(self.task, f"solve the robosuite {self.task} task")
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {"render_mode": self.render_mode, "max_episode_steps": self.episode_length}
+
+    def make_single_env(self, render_mode: str | None = "rgb_array") -> RobosuiteEnv:
+        """One LeRobot-convention env (not vectorised) for recorders and scripted experts."""
+        return RobosuiteEnv(self, render_mode=render_mode)
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        """``{"robosuite": {0: VectorEnv}}`` for lerobot-eval (same shape as LeRobot's default)."""
+        if n_envs < 1:
+            raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+        factory = functools.partial(_make_env, self, self.render_mode)
+        fns = [factory for _ in range(n_envs)]
+        if use_async_envs and n_envs > 1:
+            # forkserver: workers start clean instead of inheriting a GL context through fork().
+            vec = gym.vector.AsyncVectorEnv(
+                fns, context="forkserver", autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+            )
+        else:
+            vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        return {self.type: {0: vec}}
+
+
+def _make_env(cfg: RobosuiteEnvConfig, render_mode: str | None) -> RobosuiteEnv:
+    """Module-level factory so that AsyncVectorEnv can pickle it."""
+    return RobosuiteEnv(cfg, render_mode=render_mode)
+
+
+class RobosuiteEnv(gym.Env):
+    """One robosuite env behind LeRobot's observation / info conventions (see module docstring).
+
+    The simulator is built on first use (reset/step/render), so that vector-env workers create
+    their own GL contexts.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+
+    def __init__(self, cfg: RobosuiteEnvConfig, render_mode: str | None = "rgb_array"):
+        super().__init__()
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
+        self.cfg = cfg
+        self.render_mode = render_mode
+        self.task = cfg.task
+        self.task_description = cfg.task_description
+        self.metadata = {"render_modes": ["rgb_array"], "render_fps": cfg.fps}
+        self._max_episode_steps = int(cfg.episode_length)  # lerobot-eval reads this via env.call
+        self._env: Any = None
+        self._elapsed = 0
+
+        obs_spaces: dict[str, spaces.Space] = {
+            key: spaces.Box(-np.inf, np.inf, shape=cfg.features[key].shape, dtype=np.float32)
+            for key in ("agent_pos", "environment_state")
+        }
+        if cfg.obs_type == "pixels_agent_pos":
+            img = (cfg.observation_height, cfg.observation_width, 3)
+            obs_spaces["pixels"] = spaces.Dict(
+                {k: spaces.Box(0, 255, shape=img, dtype=np.uint8) for k in cfg.image_keys}
+            )
+        self.observation_space = spaces.Dict(obs_spaces)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(cfg.action_dim,), dtype=np.float32)
+
+    # -- simulator -------------------------------------------------------------------------
+    @property
+    def sim_env(self):
+        """The underlying robosuite env (built on first access)."""
+        if self._env is None:
+            self._env = self._build()
+        return self._env
+
+    def _build(self):
+        cfg = self.cfg
+        robosuite = _robosuite()
+        pixels = cfg.obs_type == "pixels_agent_pos"
+        kwargs: dict[str, Any] = dict(
+            robots=cfg.robot,
+            controller_configs=controller_config(cfg.robot, cfg.control_mode),
+            has_renderer=False,
+            has_offscreen_renderer=pixels or self.render_mode == "rgb_array",
+            use_camera_obs=pixels,
+            use_object_obs=True,
+            reward_shaping=True,
+            control_freq=cfg.fps,
+            horizon=cfg.episode_length,
+            ignore_done=True,  # we count steps ourselves (truncation) and end on success
+            hard_reset=False,  # reloading the MJCF every reset costs ~0.5 s and changes nothing here
+        )
+        if pixels:
+            kwargs.update(
+                camera_names=list(cfg.camera_names),
+                camera_heights=cfg.observation_height,
+                camera_widths=cfg.observation_width,
+                camera_depths=cfg.use_depth,
+            )
+        try:
+            env = robosuite.make(cfg.task, **kwargs)
+        except Exception as e:  # robosuite raises bare errors for unknown cameras, GL failures, ...
+            if "camera" in str(e).lower() or "GL" in str(e) or "EGL" in str(e):
+                raise RuntimeError(
+                    f"could not build robosuite {cfg.task!r} with cameras {cfg.camera_names}: {e}. "
+                    "If this is a GL error: set MUJOCO_GL=egl (needs libegl1 + libegl-mesa0) or "
+                    "MUJOCO_GL=osmesa (needs libosmesa6); see scripts/setup_system.sh."
+                ) from e
+            raise
+        valid = tuple(env.sim.model.camera_names)
+        try:
+            cfg._check_cameras(valid)
+        except ValueError:
+            env.close()
+            raise
+        return env
+
+    # -- LeRobot observation ---------------------------------------------------------------
+    def _format_obs(self, raw: dict) -> dict:
+        cfg = self.cfg
+        agent_pos = np.concatenate(
+            [raw["robot0_eef_pos"], raw["robot0_eef_quat"], raw["robot0_gripper_qpos"], raw["robot0_joint_pos"]]
+        ).astype(np.float32)
+        obs = {"agent_pos": agent_pos, "environment_state": raw["object-state"].astype(np.float32)}
+        if cfg.obs_type == "pixels_agent_pos":
+            pixels = {}
+            for cam in cfg.camera_names:
+                # OpenGL's origin is bottom-left: flip rows so that images are upright.
+                pixels[cam] = np.ascontiguousarray(raw[f"{cam}_image"][::-1])
+                if cfg.use_depth:
+                    pixels[f"{cam}_depth"] = self._depth_to_uint8(raw[f"{cam}_depth"][::-1])
+            obs["pixels"] = pixels
+        return obs
+
+    def _depth_to_uint8(self, depth: np.ndarray) -> np.ndarray:
+        from robosuite.utils.camera_utils import get_real_depth_map
+
+        metres = get_real_depth_map(self.sim_env.sim, np.clip(depth, 0.0, 1.0))
+        scaled = np.clip(metres / self.cfg.depth_max_m, 0.0, 1.0) * 255.0
+        d8 = np.round(scaled).astype(np.uint8)
+        return np.ascontiguousarray(np.repeat(d8.reshape(d8.shape[0], d8.shape[1], 1), 3, axis=2))
+
+    # -- gym API ---------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        env = self.sim_env
+        # Derive robosuite's (global-numpy) sampling seed from gym's np_random: a given reset seed
+        # always gives the same scene, and unseeded resets continue that sequence.
+        with _seeded_global_numpy(int(self.np_random.integers(2**31 - 1))):
+            raw = env.reset()
+        self._elapsed = 0
+        return self._format_obs(raw), {"is_success": False}
+
+    def step(self, action: np.ndarray):
+        if self._env is None:
+            raise RuntimeError("call reset() before step()")
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != self.action_space.shape:
+            raise ValueError(
+                f"action has shape {action.shape}, expected {self.action_space.shape} "
+                f"({self.cfg.control_mode} for {self.cfg.robot})"
+            )
+        raw, reward, _, _ = self._env.step(np.clip(action, -1.0, 1.0))
+        self._elapsed += 1
+        success = bool(self._env._check_success())
+        terminated = success and self.cfg.terminate_on_success
+        truncated = self._elapsed >= self._max_episode_steps and not terminated
+        info = {"is_success": success}
+        return self._format_obs(raw), float(reward), terminated, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            return None
+        size = self.cfg.render_size
+        frame = self.sim_env.sim.render(width=size, height=size, camera_name=self.cfg.render_camera)
+        return np.ascontiguousarray(frame[::-1])
+
+    def close(self) -> None:
+        if self._env is not None:
+            self._env.close()
+            self._env = None
+
+    # -- privileged state for scripted experts ----------------------------------------------
+    def privileged_state(self) -> dict[str, np.ndarray]:
+        """World-frame simulator state for scripted experts (never part of a policy input).
+
+        Keys: ``eef_pos`` (3), ``eef_quat`` (4, xyzw; the controller's grip site), ``base_pos`` (3),
+        ``base_quat`` (4, xyzw; frame of OSC deltas), ``gripper_qpos``, ``table_height`` (1), and
+        per task: Lift ``cube_pos``/``cube_quat``/``cube_half_size`` and ``grasped`` (1, 0/1);
+        Stack ``cubeA_*``/``cubeB_*`` and ``grasped`` (cube A held).
+        """
+        if self._env is None:
+            raise RuntimeError("call reset() before privileged_state()")
+        import robosuite.utils.transform_utils as T
+
+        env = self._env
+        robot = env.robots[0]
+        data = env.sim.data
+        site = robot.eef_site_id["right"]
+        base_body = env.sim.model.body_name2id(robot.robot_model.root_body)
+        state: dict[str, np.ndarray] = {
+            "eef_pos": np.array(data.site_xpos[site]),
+            "eef_quat": T.mat2quat(np.array(data.site_xmat[site]).reshape(3, 3)),
+            "base_pos": np.array(data.body_xpos[base_body]),
+            "base_quat": T.mat2quat(np.array(data.body_xmat[base_body]).reshape(3, 3)),
+            "gripper_qpos": np.array(data.qpos[robot._ref_gripper_joint_pos_indexes["right"]]),
+            "table_height": np.array([env.model.mujoco_arena.table_offset[2]]),
+        }
+        objects = {"Lift": {"cube": "cube"}, "Stack": {"cubeA": "cubeA", "cubeB": "cubeB"}}.get(self.task, {})
+        for name, attr in objects.items():
+            obj = getattr(env, attr)
+            body = env.sim.model.body_name2id(obj.root_body)
+            state[f"{name}_pos"] = np.array(data.body_xpos[body])
+            state[f"{name}_quat"] = T.convert_quat(np.array(data.body_xquat[body]), to="xyzw")
+            state[f"{name}_half_size"] = np.array(obj.size, dtype=np.float64)
+        if objects:
+            held = env.cube if self.task == "Lift" else env.cubeA
+            state["grasped"] = np.array([float(env._check_grasp(gripper=robot.gripper, object_geoms=held))])
+        return state
