@@ -453,6 +453,10 @@ class DatasetHandle:
         return self._cls.resume(self.cfg.repo_id, root=self.root, rgb_encoder=self._encoder)
 
     def save_episode(self) -> None:
+        import datasets
+
+        # LeRobot's metadata loading re-enables datasets' bars; one "Map" bar per episode is noise.
+        datasets.disable_progress_bars()
         self.ds.save_episode()
         self._since_checkpoint += 1
         if self._since_checkpoint >= self.cfg.checkpoint_every:
