@@ -1,0 +1,258 @@
+"""Configuration of the ICRT in-context policy with a pluggable action tokenizer (LeRobot type ``icrt_histat``).
+
+Layout and conventions follow ``lerobot/policies/act/configuration_act.py``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.configs.types import FeatureType
+from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+
+from lerobot_histat.tokenizers.base import TokenizerConfig
+
+logger = logging.getLogger(__name__)
+
+OBS_STATE = "observation.state"
+OBS_ENV_STATE = "observation.environment_state"
+ACTION = "action"
+
+
+def _default_tokenizer() -> TokenizerConfig:
+    # Resolved at instance creation: the HiST-AT config registers itself as the draccus choice "histat"
+    # when lerobot_histat.tokenizers is imported.
+    import lerobot_histat.tokenizers  # noqa: F401
+
+    return TokenizerConfig.get_choice_class("histat")()
+
+
+@PreTrainedConfig.register_subclass("icrt_histat")
+@dataclass
+class ICRTHistatConfig(PreTrainedConfig):
+    """ICRT (Fu et al. 2024) in-context imitation policy; action tokens come from ``tokenizer``.
+
+    Training sequence (one sample): a full *prompt* demonstration of the sample's task, taken from a
+    DIFFERENT episode of the same ``task_index`` (see ``lerobot_histat.datasets.prompt_bank``), then the
+    *query* window of the sample's own episode, interleaved as
+    ``[o_p1, a_p1, ..., o_pM, a_pM, o_q1, a_q1, ..., o_qN, a_qN]`` with plain causal attention. The
+    output at each query observation token predicts the next ``chunk_size`` actions (L1 loss); prompt
+    positions get no loss.
+
+    Query window: ``observation_delta_indices = range(n_query_steps)`` -- the query starts at the sampled
+    frame and looks FORWARD (frames past the episode end are padded by LeRobot and ignored), so every
+    frame of an episode is a possible query start and ``action_delta_indices`` covers
+    ``n_query_steps + chunk_size - 1`` actions (query step i predicts actions i .. i+chunk_size-1), plus
+    ``action_token_history`` past actions for chunk tokenizers (FAST).
+
+    Args (the ones most likely to change):
+        n_query_steps: query length N (steps) per training sample.
+        chunk_size: actions predicted per query observation (ICRT: 16).
+        n_action_steps: actions taken from one predicted chunk before predicting again (chunk queue);
+            must be 1 with temporal ensembling.
+        temporal_ensemble_coeff: ``None`` = plain chunk queue. Otherwise the action executed at time t is
+            the weighted mean of all chunks' predictions for t with weights ``exp(-coeff * i)``, ``i = 0``
+            for the OLDEST prediction (ACT's convention). ICRT weights newer predictions more
+            (``exp(0.05 i)`` over its queue, oldest first), which is ``coeff = -0.05`` here: the default.
+        d_model, n_layers, n_heads, dropout: decoder size (CPU-friendly default; paper scale is
+            768 / 12 / 12).
+        max_seq_len: longest token sequence (2 tokens per step). Training refuses configs whose
+            ``2 * (max_prompt_steps + n_query_steps)`` does not fit. At inference, when the next step would
+            not fit, the OLDEST HALF of the query steps is dropped (the prompt is always kept) and the KV
+            cache is rebuilt once from the kept tokens (see ``ICRTHistatPolicy``).
+        tokenizer: action tokenizer config (``--policy.tokenizer.type=histat|lipvq|vq|lfq|fast|bin|mlp``);
+            ``tokenizer.action_dim`` is set from the dataset's action feature.
+        detach_action_tokens: stop gradients from the policy loss into the tokenizer (LipVQ-VAE / the
+            paper's code: the tokenizer is trained by its own losses only). The ``mlp`` tokenizer (ICRT's
+            action encoder) has no loss that trains its encoder, so for it this is forced to False.
+        tokenizer_lr, tokenizer_weight_decay: the tokenizer's own AdamW param group (LipVQ-VAE: 1e-3/1e-4).
+        use_prompt: False gives the BC-Transformer baseline (no prompt, same code path).
+        max_prompt_steps, prompt_subsample: cap on prompt length; longer prompts are subsampled uniformly
+            over the whole episode (``'uniform'``, keeps first and last frames) or cut to the first
+            ``max_prompt_steps`` frames (``'truncate'``).
+        allow_same_episode_prompt: a task with a single episode raises an error unless this is True, in
+            which case that episode prompts itself (with a warning).
+        prompt_dataset_repo_id / prompt_dataset_root: LeRobotDataset the inference prompts come from
+            (filled with the training dataset automatically, so ``lerobot-eval --policy.path=...`` works while
+            it is on disk).
+        prompt_task: task text to use when the observation carries none (or an empty string).
+        prompt_episode: force this episode index as the prompt (must belong to the task).
+        prompt_sampling: ``'first'`` = lowest episode index of the task; ``'random'`` = a seeded draw per
+            ``reset()``.
+        seed: seed of the prompt sampler (each training process derives its own stream from seed + rank).
+        pretrained_backbone_weights: path to a local ResNet-18 ``state_dict`` file (``.pt``/``.pth`` or
+            ``.safetensors``) or None (trained from scratch). Never downloaded.
+    """
+
+    # Input / output structure.
+    n_obs_steps: int = 1
+    n_query_steps: int = 16
+    chunk_size: int = 16
+    n_action_steps: int = 1
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ENV": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MEAN_STD,
+        }
+    )
+
+    # Decoder.
+    d_model: int = 256
+    n_layers: int = 4
+    n_heads: int = 4
+    ffn_hidden: int | None = None
+    dropout: float = 0.1
+    max_seq_len: int = 256
+
+    # Observation encoder.
+    vision_backbone: str = "resnet18"
+    pretrained_backbone_weights: str | None = None
+    image_feature_dim: int = 128
+    state_hidden_dim: int = 256
+    # GroupNorm instead of BatchNorm in the ResNet (trained from scratch with small batches).
+    backbone_group_norm: bool = True
+
+    # Action tokens.
+    tokenizer: TokenizerConfig = field(default_factory=_default_tokenizer)
+    detach_action_tokens: bool = True
+    tokenizer_lr: float = 1e-3
+    tokenizer_weight_decay: float = 1e-4
+    action_proj_hidden_dim: int = 256
+    head_hidden_dim: int = 256
+
+    # Prompts.
+    use_prompt: bool = True
+    max_prompt_steps: int = 48
+    prompt_subsample: str = "uniform"
+    allow_same_episode_prompt: bool = False
+    prompt_dataset_repo_id: str | None = None
+    prompt_dataset_root: str | None = None
+    prompt_task: str | None = None
+    prompt_episode: int | None = None
+    prompt_sampling: str = "first"
+    # Keep decoded prompt images in memory (per episode: max_prompt_steps * C*H*W * 4 bytes per camera).
+    prompt_cache_images: bool = True
+    seed: int = 1000
+
+    # Inference.
+    temporal_ensemble_coeff: float | None = -0.05
+
+    # Training preset.
+    optimizer_lr: float = 1e-4
+    optimizer_weight_decay: float = 1e-4
+    optimizer_grad_clip_norm: float = 10.0
+    scheduler_warmup_steps: int = 500
+    scheduler_decay_steps: int | None = None
+    use_scheduler: bool = False
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.n_obs_steps != 1:
+            raise ValueError(f"icrt_histat uses one observation per token; got n_obs_steps={self.n_obs_steps}")
+        for name in ("n_query_steps", "chunk_size", "n_action_steps", "max_prompt_steps", "max_seq_len"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--policy.{name} must be >= 1, got {getattr(self, name)}")
+        if self.n_action_steps > self.chunk_size:
+            raise ValueError(
+                f"--policy.n_action_steps={self.n_action_steps} exceeds --policy.chunk_size={self.chunk_size}; "
+                "a chunk cannot supply more actions than it predicts"
+            )
+        if self.temporal_ensemble_coeff is not None and self.n_action_steps > 1:
+            raise ValueError(
+                "temporal ensembling needs a prediction every step: set --policy.n_action_steps=1 or "
+                "--policy.temporal_ensemble_coeff=null"
+            )
+        if self.prompt_subsample not in ("uniform", "truncate"):
+            raise ValueError(f"--policy.prompt_subsample must be 'uniform' or 'truncate', got {self.prompt_subsample!r}")
+        if self.prompt_sampling not in ("first", "random"):
+            raise ValueError(f"--policy.prompt_sampling must be 'first' or 'random', got {self.prompt_sampling!r}")
+        if not self.vision_backbone == "resnet18":
+            raise ValueError(f"only vision_backbone='resnet18' is supported, got {self.vision_backbone!r}")
+        need = 2 * ((self.max_prompt_steps if self.use_prompt else 0) + self.n_query_steps)
+        if need > self.max_seq_len:
+            raise ValueError(
+                f"a training sequence has up to 2 * (max_prompt_steps + n_query_steps) = {need} tokens but "
+                f"max_seq_len={self.max_seq_len}; raise --policy.max_seq_len or lower --policy.max_prompt_steps"
+            )
+        if self.tokenizer.type == "mlp" and self.detach_action_tokens:
+            # ICRT's MLP action encoder is trained by the policy loss only; detaching would freeze it at init.
+            logger.info("tokenizer 'mlp' has no loss training its encoder: detach_action_tokens set to False")
+            self.detach_action_tokens = False
+
+    # -- LeRobot hooks ------------------------------------------------------------------------------
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig | None:
+        # Off by default (ICRT trains with a constant lr after warm-up is optional). The scheduler scales
+        # every param group's own lr, so the tokenizer group keeps its ratio to the policy lr.
+        if not self.use_scheduler:
+            return None
+        return CosineDecayWithWarmupSchedulerConfig(
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.optimizer_lr * 0.1,
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps or 100_000,
+        )
+
+    def validate_features(self) -> None:
+        if self.action_feature is None or len(self.action_feature.shape) != 1:
+            raise ValueError(
+                "icrt_histat needs a 1-D 'action' output feature; the dataset has "
+                f"{self.output_features!r}"
+            )
+        if self.robot_state_feature is None and self.env_state_feature is None and not self.image_features:
+            raise ValueError(
+                "icrt_histat needs at least one of 'observation.state', 'observation.environment_state' or "
+                f"an 'observation.images.*' camera among the inputs; got {list(self.input_features or {})}"
+            )
+        for key, ft in self.image_features.items():
+            if len(ft.shape) != 3 or ft.shape[0] not in (1, 3, 4):
+                raise ValueError(
+                    f"camera {key!r} has shape {tuple(ft.shape)}; expected (C, H, W) with C = 1 (depth), "
+                    "3 (RGB) or 4 (RGB-D)"
+                )
+        action_dim = self.action_feature.shape[0]
+        if self.tokenizer.action_dim != action_dim:
+            self.tokenizer.action_dim = action_dim
+            # Re-run the tokenizer config's own checks with the new size.
+            post = getattr(self.tokenizer, "__post_init__", None)
+            if callable(post):
+                post()
+        for ft_type in (FeatureType.STATE, FeatureType.ACTION):
+            if ft_type.value not in {str(k.value if hasattr(k, "value") else k) for k in self.normalization_mapping}:
+                logger.warning("normalization_mapping has no entry for %s: it stays unnormalised", ft_type.value)
+
+    @property
+    def action_token_history(self) -> int:
+        """L - 1: past actions an action token needs besides its own (tokenizers with ``min_seq_len = L``
+        embed whole chunks; the policy gives step t the chunk ENDING at t). 0 for per-action tokenizers."""
+        from lerobot_histat.tokenizers.base import make_tokenizer
+
+        key = repr(self.tokenizer)
+        if getattr(self, "_history_key", None) != key:
+            self._history = int(getattr(make_tokenizer(self.tokenizer), "min_seq_len", 1)) - 1
+            self._history_key = key
+        return self._history
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(self.n_query_steps))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(-self.action_token_history, self.n_query_steps + self.chunk_size - 1))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
