@@ -40,6 +40,7 @@ buffer of any length (``_load_from_state_dict`` resizes it) and rebuilds the BPE
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from dataclasses import dataclass
@@ -183,12 +184,13 @@ class FASTTokenizer(ActionTokenizer):
         """Rounded, scaled DCT coefficients of chunks ``(..., seq_len, D)`` -> ``(..., seq_len, D)``
         (float holding integers), frequency along the second-to-last axis."""
         c = self.config
-        coeff = torch.einsum("ks,...sd->...kd", self.dct.to(chunk_actions.dtype), self.normalise(chunk_actions))
+        x = self.normalise(chunk_actions).transpose(-1, -2)  # (..., D, S): time last
+        # One GEMM (rows = every chunk and dimension) instead of many tiny batched products.
+        coeff = (x.reshape(-1, c.seq_len) @ self.dct.to(x.dtype).T).reshape(x.shape).transpose(-1, -2)
         return torch.round(coeff * c.scale).clamp_(-c.coeff_max, c.coeff_max)
 
     def coefficients(self, actions: Tensor) -> Tensor:
         """Coefficients of the chunk starting at every position: ``(B, T, D)`` -> ``(B, T, seq_len, D)``."""
-        # Normalisation is elementwise, so chunking first gives the same result as per-chunk FAST.
         return self.chunk_coefficients(self.chunks(actions))
 
     def _to_strings(self, q: np.ndarray) -> list[str]:
@@ -201,20 +203,28 @@ class FASTTokenizer(ActionTokenizer):
     def _tokenize(self, q: Tensor) -> Tensor:
         """Coefficients ``(B, T, S, D)`` -> padded BPE ids ``(B, T, max_tokens)`` long (-1 = padding)."""
         b, t = q.shape[:2]
-        rows = q.reshape(b * t, -1).cpu().numpy()
-        encodings = self.bpe.encode_batch(self._to_strings(rows))
+        strings = self._to_strings(q.reshape(b * t, -1).cpu().numpy())
+        # encode_batch_fast skips the character offsets we do not need (about a third faster).
+        encode = getattr(self.bpe, "encode_batch_fast", self.bpe.encode_batch)
+        encodings = encode(strings)
+        lengths = np.fromiter((len(e.ids) for e in encodings), dtype=np.int64, count=len(encodings))
+        flat = np.fromiter(itertools.chain.from_iterable(e.ids for e in encodings), dtype=np.int64,
+                           count=int(lengths.sum()))
         ids = np.full((b * t, self.max_tokens), -1, dtype=np.int64)
-        for i, enc in enumerate(encodings):
-            e = enc.ids
-            ids[i, : len(e)] = e
+        ids[np.arange(self.max_tokens)[None, :] < lengths[:, None]] = flat  # row-major fill = per chunk
         return torch.from_numpy(ids).view(b, t, self.max_tokens).to(q.device)
 
     def embed_codes(self, codes: Tensor) -> Tensor:
-        """Mean token embedding per chunk: ``(B, T, max_tokens)`` -> ``(B, T, embed_dim)``."""
-        b, t, n = codes.shape
-        flat = codes.reshape(b * t, n).clamp(max=self.config.vocab_size)
-        flat = torch.where(flat < 0, torch.full_like(flat, self.config.vocab_size), flat)
-        return self.token_embedding(flat).view(b, t, -1)
+        """Mean token embedding per chunk: ``(B, T, n_tokens)`` (-1 = padding) -> ``(B, T, embed_dim)``.
+
+        Only the real tokens are looked up (bags given by offsets), not the padding columns."""
+        b, t, _ = codes.shape
+        valid = codes >= 0
+        ids = codes[valid].clamp(max=self.config.vocab_size)  # unknown ids -> the (zero) padding row
+        counts = valid.sum(-1).reshape(-1)
+        offsets = torch.zeros_like(counts)
+        offsets[1:] = counts.cumsum(0)[:-1]
+        return self.token_embedding(ids, offsets).view(b, t, -1)
 
     # -- interface ----------------------------------------------------------------------------------
     def forward(self, actions: Tensor, timestamps: Tensor | None = None,
