@@ -23,6 +23,17 @@ NAMES = ["histat", "lipvq", "vq", "lfq", "fast", "bin", "mlp"]
 SELF_SUPERVISED = {"histat", "lipvq", "vq", "lfq", "mlp"}
 B, S, D = 4, 16, 7
 
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """These tensors are tiny: a second OpenMP thread only adds synchronisation, and on a busy
+    2-core machine a descheduled partner thread stalls every op (measured: 230 ms vs 4 ms for one
+    MLP training step). Restored afterwards so other test modules keep their setting."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
 try:
     import lerobot_histat.tokenizers as T
 
@@ -54,13 +65,21 @@ def timestamps_for(actions: torch.Tensor) -> torch.Tensor:
     return torch.linspace(0, 1, actions.shape[1]).expand(actions.shape[0], -1).contiguous()
 
 
+_FITTED: dict[str, dict[str, torch.Tensor]] = {}
+
+
 def build(name: str, fit: bool = True):
+    """A fresh tokenizer (seeded init); fitted ones are fitted once per session and the fitted
+    state is loaded into later instances (fitting FAST's BPE is the slow part)."""
     torch.manual_seed(0)
     cfg = config_class(name)(action_dim=D, seq_len=S)
     tok = T.make_tokenizer(cfg)
     if fit and tok.requires_fit:
-        episodes = smooth_actions(40, 60, seed=1)
-        tok.fit(episodes.reshape(-1, D), torch.arange(40).repeat_interleave(60))
+        if name not in _FITTED:
+            episodes = smooth_actions(40, 60, seed=1)
+            tok.fit(episodes.reshape(-1, D), torch.arange(40).repeat_interleave(60))
+            _FITTED[name] = {k: v.clone() for k, v in tok.state_dict().items()}
+        tok.load_state_dict(_FITTED[name])
     return tok
 
 
