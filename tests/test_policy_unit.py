@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -228,6 +229,10 @@ def test_save_load_roundtrip_keeps_stats_fit_and_prompt_source(state_ds, tmp_pat
     cfg = _cfg("bin")
     policy, pre, _ = _policy(state_ds, cfg)
     assert policy.tokenizer.is_fitted
+    # Fitted on NORMALISED actions (MEAN_STD): bin range is a few std around 0, not the raw range.
+    raw = torch.from_numpy(np.stack(state_ds.hf_dataset.with_format("numpy")["action"]))
+    norm = policy.normalize({"action": raw})["action"]
+    torch.testing.assert_close(policy.tokenizer.action_min, norm.min(0).values, atol=1e-4, rtol=0)
     policy.save_pretrained(tmp_path / "ckpt")
     loaded = ICRTHistatPolicy.from_pretrained(tmp_path / "ckpt")
     assert loaded.config.prompt_dataset_repo_id == state_ds.repo_id
@@ -239,3 +244,64 @@ def test_save_load_roundtrip_keeps_stats_fit_and_prompt_source(state_ds, tmp_pat
         p.reset()
         acts.append(torch.stack([p.select_action(_obs(frames[t], pre)) for t in range(3)]))
     torch.testing.assert_close(acts[0], acts[1], atol=1e-6, rtol=0)
+
+
+def test_set_prompt_and_chunk_queue(state_ds):
+    """set_prompt(dataset, episode) and set_prompt(raw arrays) give the automatic prompt's actions; the
+    chunk queue re-plans every n_action_steps."""
+    cfg = _cfg(n_action_steps=2, prompt_episode=3)
+    policy, pre, _ = _policy(state_ds, cfg)
+    frames = LeRobotDataset(state_ds.repo_id, root=state_ds.root)
+    task = frames[PromptBank(frames, [], [], rank=0).episode_from[3]]["task"]
+    obs = []
+    for t in range(4):
+        o = _obs(frames[t], pre)
+        o["task"] = [task]
+        obs.append(o)
+
+    def rollout():
+        policy.reset()
+        return torch.stack([policy.select_action(o) for o in obs])
+
+    auto = rollout()
+    assert len(policy._action_queue) == 0 and policy._step == 4
+    policy.set_prompt(dataset=frames, episode_index=3)
+    torch.testing.assert_close(rollout(), auto, atol=1e-6, rtol=0)
+    ep = policy._inference_bank().get_episode(3)
+    policy.set_prompt(states=ep.data["observation.state"], env_states=ep.data["observation.environment_state"],
+                      actions=ep.data["action"], timestamps=ep.timestamps, episode_length=ep.episode_length)
+    torch.testing.assert_close(rollout(), auto, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="environment_state"):
+        policy.set_prompt(states=ep.data["observation.state"], actions=ep.data["action"])
+    policy.set_prompt(None)
+    # Chunk queue: actions 0,1 come from the first chunk, 2,3 from the one predicted at step 2.
+    policy.reset()
+    chunks = []
+    for o in obs:
+        policy.select_action(o)
+        chunks.append(policy.head(policy._last_out).view(1, cfg.chunk_size, -1))
+    torch.testing.assert_close(auto[1], chunks[0][:, 1])
+    torch.testing.assert_close(auto[3], chunks[2][:, 1])
+
+
+def test_observation_encoder_depth_rgbd_and_local_backbone_weights(tmp_path):
+    from lerobot_histat.policies.observation_encoder import ObservationEncoder, resnet18_trunk
+
+    torch.manual_seed(0)
+    src = resnet18_trunk(3)
+    torch.save(src.state_dict(), tmp_path / "r18.pt")
+    shapes = {"observation.images.rgb": (3, 16, 16), "observation.images.depth": (1, 16, 16),
+              "observation.images.rgbd": (4, 16, 16)}
+    enc = ObservationEncoder({"observation.state": 4}, shapes, d_model=32, state_hidden_dim=16,
+                             image_feature_dim=8, pretrained_weights=str(tmp_path / "r18.pt"))
+    rgb, depth = enc.backbones[0], enc.backbones[1]
+    assert torch.equal(rgb.conv1.weight, src.conv1.weight)  # 3-channel camera: all weights loaded
+    assert torch.equal(depth.layer1[0].conv1.weight, src.layer1[0].conv1.weight)
+    assert depth.conv1.weight.shape[1] == 1 and enc.backbones[2].conv1.weight.shape[1] == 4
+    obs = {"observation.state": torch.randn(2, 5, 4), **{k: torch.rand(2, 5, *s) for k, s in shapes.items()}}
+    assert enc(obs, lead=2).shape == (2, 5, 32)
+    with pytest.raises(FileNotFoundError, match="never downloaded"):
+        resnet18_trunk(3, weights_path=str(tmp_path / "missing.pt"))
+    obs["observation.images.depth"] = torch.rand(2, 5, 3, 16, 16)
+    with pytest.raises(ObservationShapeError, match="depth"):
+        enc(obs, lead=2)

@@ -213,6 +213,14 @@ class ICRTHistatPolicy(PreTrainedPolicy):
 
     # -- tokens --------------------------------------------------------------------------------------
     @property
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
+        """Hub README: what the policy is, which tokenizer, which dataset (rendered offline; LeRobot's
+        default card validates over HTTP and does not mention the tokenizer)."""
+        from lerobot_histat.policies.icrt_histat.model_card import build_model_card
+
+        return build_model_card(self.config, dataset_repo_id, cfg=cfg, dataset_meta=dataset_meta,
+                                license=license, tags=tags)
+
     def _chunk_len(self) -> int:
         """L: how many actions one action token covers (1 for per-action tokenizers)."""
         return int(getattr(self.tokenizer, "min_seq_len", 1))
@@ -359,13 +367,15 @@ class ICRTHistatPolicy(PreTrainedPolicy):
     def set_prompt(self, prompt: PromptEpisode | list[PromptEpisode] | None = None, *, dataset=None,
                    episode_index: int | None = None, states: Tensor | np.ndarray | None = None,
                    env_states: Tensor | np.ndarray | None = None, images: dict[str, Tensor] | None = None,
-                   actions: Tensor | np.ndarray | None = None, timestamps: Tensor | np.ndarray | None = None) -> None:
+                   actions: Tensor | np.ndarray | None = None, timestamps: Tensor | np.ndarray | None = None,
+                   episode_length: int | None = None) -> None:
         """Hand in the prompt demonstration (unnormalised, as the dataset stores it) for the next rollout(s).
 
         One of: ``prompt`` (a :class:`PromptEpisode`, or a list, one per environment); ``dataset`` (a local
         ``LeRobotDataset``) + ``episode_index``; or raw ``states (M, S)``, ``env_states (M, E)``,
         ``images {camera: (M, C, H, W)}`` floats as the dataset gives them, ``actions (M, A)`` and optional
-        ``timestamps (M,)`` (default ``linspace(0, 1, M)``). ``set_prompt(None)`` returns to automatic
+        ``timestamps (M,)`` (default ``linspace(0, 1, M)``) and ``episode_length`` (frames of the original
+        episode, default M; it scales the query's action timestamps). ``set_prompt(None)`` returns to automatic
         prompts. Takes effect now (the context is reset).
         """
         if dataset is not None:
@@ -392,7 +402,7 @@ class ICRTHistatPolicy(PreTrainedPolicy):
                 if v.shape[0] != m:
                     raise ValueError(f"set_prompt: {k!r} has {v.shape[0]} steps but actions has {m}")
             ts = torch.linspace(0, 1, m) if timestamps is None else torch.as_tensor(np.asarray(timestamps)).float()
-            prompt = PromptEpisode(-1, -1, data, ts, m)
+            prompt = PromptEpisode(-1, -1, data, ts, int(episode_length or m))
         if prompt is None:
             self._user_prompts = None
         else:
