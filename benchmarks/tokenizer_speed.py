@@ -238,15 +238,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=None)
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--tokenizers", nargs="*", default=ORDER, help=f"subset of {ORDER}")
+    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1,
+                    help="torch threads (default: all cores, os.cpu_count())")
     ap.add_argument("--profile", action="store_true", help="profile HiST-AT even if it meets its targets")
     ap.add_argument("--out", type=Path, default=Path("results/tokenizer_speed.json"))
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("lerobot_histat").setLevel(logging.WARNING)
 
-    torch.set_num_threads(os.cpu_count() or 1)
-    warmup = args.warmup if args.warmup is not None else (1 if args.quick else 5)
-    repeats = args.repeats if args.repeats is not None else (3 if args.quick else 30)
+    if args.threads < 1:
+        ap.error(f"--threads must be >= 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
+    warmup = args.warmup if args.warmup is not None else (1 if args.quick else 3)
+    repeats = args.repeats if args.repeats is not None else (3 if args.quick else 15)
     unknown = [n for n in args.tokenizers if n not in REGISTRY]
     if unknown:
         ap.error(f"unknown tokenizers {unknown}; registered: {sorted(REGISTRY)}")

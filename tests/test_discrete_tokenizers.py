@@ -250,3 +250,23 @@ def test_mlp_flops_match_flop_counter():
     with FlopCounterMode(display=False) as train_counter:
         tok(x).loss.backward()
     assert train_counter.get_total_flops() == tok.flops_per_action(True) * 8 * S
+
+
+def test_fast_failed_fit_keeps_previous_state(fast, train_episodes, monkeypatch):
+    import copy
+
+    import lerobot_histat.tokenizers.fast as fast_module
+
+    tok = copy.deepcopy(fast)
+    before = {k: v.clone() for k, v in tok.state_dict().items()}
+
+    def broken_trainer(*args, **kwargs):
+        raise RuntimeError("simulated BPE trainer failure")
+
+    monkeypatch.setattr(fast_module.trainers, "BpeTrainer", broken_trainer)
+    with pytest.raises(RuntimeError, match="simulated"):
+        tok.fit(train_episodes.reshape(-1, D) * 3.0)  # different data: quantiles would change
+    after = tok.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    x = smooth_episodes(2, S, seed=31)
+    assert torch.equal(tok(x).codes, fast(x).codes)

@@ -337,22 +337,30 @@ class FASTTokenizer(ActionTokenizer):
             starts = np.sort(np.random.default_rng(c.seed).choice(starts, c.max_fit_chunks, replace=False))
         idx = np.minimum(starts[:, None] + np.arange(c.seq_len)[None], ends[starts][:, None] - 1)
 
-        self.q_low.copy_(torch.as_tensor(lo, dtype=self.q_low.dtype))
-        self.q_high.copy_(torch.as_tensor(hi, dtype=self.q_high.dtype))
-        chunk_actions = torch.as_tensor(a_np[idx], dtype=self.q_low.dtype, device=self.q_low.device)  # (M, S, D)
-        q = self.chunk_coefficients(chunk_actions).reshape(len(starts), -1).cpu().numpy()
-        strings = self._to_strings(q)
+        # Nothing is changed until everything has succeeded: a failing fit leaves the old state intact.
+        old_lo, old_hi = self.q_low.clone(), self.q_high.clone()
+        try:
+            self.q_low.copy_(torch.as_tensor(lo, dtype=self.q_low.dtype))
+            self.q_high.copy_(torch.as_tensor(hi, dtype=self.q_high.dtype))
+            chunk_actions = torch.as_tensor(a_np[idx], dtype=self.q_low.dtype, device=self.q_low.device)  # (M,S,D)
+            q = self.chunk_coefficients(chunk_actions).reshape(len(starts), -1).cpu().numpy()
+            strings = self._to_strings(q)
 
-        alphabet = [chr(CHAR_OFFSET + i) for i in range(c.alphabet_size)]
-        bpe = Tokenizer(models.BPE())
-        trainer = trainers.BpeTrainer(vocab_size=c.vocab_size, min_frequency=c.min_frequency,
-                                      initial_alphabet=alphabet, show_progress=False, special_tokens=[])
-        bpe.train_from_iterator(tqdm(strings, desc="FAST: training BPE", leave=False, disable=None), trainer,
-                                length=len(strings))
-        self._set_bpe(bpe)
-        self._buffers["bpe_json"] = self._json_buffer(bpe.to_str())
-        n_tok = np.mean([len(e.ids) for e in bpe.encode_batch(strings)])
-        self.mean_tokens.fill_(float(n_tok))
+            alphabet = [chr(CHAR_OFFSET + i) for i in range(c.alphabet_size)]
+            bpe = Tokenizer(models.BPE())
+            trainer = trainers.BpeTrainer(vocab_size=c.vocab_size, min_frequency=c.min_frequency,
+                                          initial_alphabet=alphabet, show_progress=False, special_tokens=[])
+            bpe.train_from_iterator(tqdm(strings, desc="FAST: training BPE", leave=False, disable=None), trainer,
+                                    length=len(strings))
+            json_buffer = self._json_buffer(bpe.to_str())
+            n_tok = float(np.mean([len(e.ids) for e in bpe.encode_batch(strings)]))
+            self._set_bpe(bpe)
+        except BaseException:
+            self.q_low.copy_(old_lo)
+            self.q_high.copy_(old_hi)
+            raise
+        self._buffers["bpe_json"] = json_buffer
+        self.mean_tokens.fill_(n_tok)
         n_merges = bpe.get_vocab_size() - c.alphabet_size
         if n_merges <= 0:
             logger.warning("FASTTokenizer.fit: BPE learned no merges (too little data?); tokens = coefficients")
