@@ -211,8 +211,6 @@ class ICRTHistatPolicy(PreTrainedPolicy):
                            "weight_decay": self.config.tokenizer_weight_decay})
         return groups
 
-    # -- tokens --------------------------------------------------------------------------------------
-    @property
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
         """Hub README: what the policy is, which tokenizer, which dataset (rendered offline; LeRobot's
         default card validates over HTTP and does not mention the tokenizer)."""
@@ -221,6 +219,8 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         return build_model_card(self.config, dataset_repo_id, cfg=cfg, dataset_meta=dataset_meta,
                                 license=license, tags=tags)
 
+    # -- tokens --------------------------------------------------------------------------------------
+    @property
     def _chunk_len(self) -> int:
         """L: how many actions one action token covers (1 for per-action tokenizers)."""
         return int(getattr(self.tokenizer, "min_seq_len", 1))
