@@ -426,6 +426,33 @@ def episodes_per_task(root: Path) -> dict[str, int]:
     return counts
 
 
+_EPISODE_TABLES: dict[str, tuple[tuple[int, int], Any]] = {}
+
+
+def fast_load_episodes(local_dir: Path):
+    """Drop-in for ``lerobot.datasets.io_utils.load_episodes``: the same rows and columns (no
+    ``stats/*``), as an in-memory ``datasets.Dataset``; unchanged files are read once per process."""
+    import datasets
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from datasets.table import InMemoryTable
+
+    paths = sorted((Path(local_dir) / "meta" / "episodes").glob("*/*.parquet"))
+    if not paths:
+        raise FileNotFoundError(f"no episode metadata under {local_dir}/meta/episodes")
+    tables = []
+    for path in paths:
+        st = path.stat()
+        key = (st.st_size, st.st_mtime_ns)
+        hit = _EPISODE_TABLES.get(str(path))
+        if hit is None or hit[0] != key:
+            table = pq.read_table(path)
+            table = table.select([c for c in table.column_names if not c.startswith("stats/")])
+            hit = _EPISODE_TABLES[str(path)] = (key, table)
+        tables.append(hit[1])
+    return datasets.Dataset(InMemoryTable(pa.concat_tables(tables, promote_options="default")))
+
+
 class DatasetHandle:
     """Opens/creates the LeRobotDataset and checkpoints it (finalize + resume) for durability."""
 
@@ -450,7 +477,16 @@ class DatasetHandle:
         self._since_checkpoint = 0
 
     def _resume(self):
-        return self._cls.resume(self.cfg.repo_id, root=self.root, rgb_encoder=self._encoder)
+        # LeRobot's resume reloads all episode metadata through `datasets.Dataset.from_parquet`, which
+        # builds an on-disk cache each time: seconds per call with a few hundred one-episode files,
+        # i.e. quadratic over a recording. The same rows read with pyarrow (files cached by size and
+        # mtime) give the same Dataset in milliseconds.
+        from unittest import mock
+
+        from lerobot.datasets import dataset_metadata
+
+        with mock.patch.object(dataset_metadata, "load_episodes", fast_load_episodes):
+            return self._cls.resume(self.cfg.repo_id, root=self.root, rgb_encoder=self._encoder)
 
     def save_episode(self) -> None:
         import datasets
