@@ -95,6 +95,28 @@ VULKAN_HELP = (
 )
 
 
+AGENT_POS_NAMES = [f"joint_{i}" for i in range(7)] + ["finger_left", "finger_right"] + [
+    f"tcp_{k}" for k in ("x", "y", "z", "qw", "qx", "qy", "qz")
+]
+
+
+def environment_state_names(task: str) -> list[str]:
+    """e.g. ``cube_pose_x ... cube_pose_qz, goal_pos_x, goal_pos_y, goal_pos_z`` for PickCube."""
+    names = []
+    for block, size in TASKS[task].state_blocks:
+        axes = ("x", "y", "z", "qw", "qx", "qy", "qz") if size == 7 else ("x", "y", "z")
+        names += [f"{block}_{a}" for a in axes]
+    return names
+
+
+def action_names(control_mode: str) -> list[str]:
+    if "joint" in control_mode:
+        return [f"joint_{i}" for i in range(7)] + ["gripper"]
+    if control_mode.endswith("_pos"):
+        return ["dx", "dy", "dz", "gripper"]
+    return ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
+
+
 def _check_choice(name: str, value: Any, choices: tuple | list | dict) -> None:
     if value not in choices:
         raise ValueError(f"unknown {name} {value!r}; valid choices: {', '.join(map(str, choices))}")
@@ -283,6 +305,10 @@ class ManiSkillLeRobotEnv(gym.Env):
                 {k: gym.spaces.Box(0, 255, shape, np.uint8) for k in cfg.image_keys}
             )
         self.observation_space = gym.spaces.Dict(spaces)
+        # Per-dimension names, used by the recorder for dataset feature "names".
+        self.agent_pos_names = AGENT_POS_NAMES
+        self.environment_state_names = environment_state_names(cfg.task)
+        self.action_names = action_names(cfg.control_mode)
 
     @staticmethod
     def _make_maniskill_env(cfg: ManiSkillEnvConfig, render_mode: str | None):

@@ -127,7 +127,7 @@ class ManiSkillCubeExpert(ScriptedExpert):
         err_xy = float(np.linalg.norm(s["tcp_pos"][:2] - above[:2]))
 
         if self.phase == "approach":
-            yaw_ok = not self.use_rotation or abs(self.yaw_target - _yaw(s["tcp_quat"])) < 0.05
+            yaw_ok = not self.use_rotation or abs(self.yaw_target - _yaw(s["tcp_quat"])) < 0.03
             if err_xy < 0.006 and abs(s["tcp_pos"][2] - above[2]) < 0.02 and yaw_ok:
                 self._set_phase("descend")
             else:
@@ -139,6 +139,9 @@ class ManiSkillCubeExpert(ScriptedExpert):
             stalled = self.phase_steps > 20 and np.linalg.norm(s["tcp_pos"][:2] - grasp_at[:2]) < 0.008
             if close_enough or stalled:
                 self._set_phase("close")
+            elif np.linalg.norm(s["tcp_pos"][:2] - grasp_at[:2]) > 0.012:
+                # pushed aside on the way down (a finger on the cube's edge): lift and re-approach
+                return self._retry(s)
             else:
                 # descend slower than we travel (why: avoid knocking the cube)
                 return self._action(s, grasp_at, GRIPPER_OPEN, self.yaw_target, speed=min(self.speed, 0.5))
@@ -200,6 +203,20 @@ class StackCubeExpert(ManiSkillCubeExpert):
 
     tasks = (("maniskill", "StackCube-v1"),)
 
+    def _grasp_yaw(self, s: dict, cube_quat: np.ndarray) -> float:
+        """Of the two grasp headings (cube faces), the one whose open fingers stay clear of the green cube."""
+        nearest = super()._grasp_yaw(s, cube_quat)
+        away = s["target_cube_pos"][:2] - s["cube_pos"][:2]
+        if np.linalg.norm(away) > 0.1:  # far apart: the fingers cannot touch it
+            return nearest
+        away = away / np.linalg.norm(away)
+
+        def clash(yaw: float) -> float:  # fingers open along the TCP's y axis
+            return abs(float(np.dot([-math.sin(yaw), math.cos(yaw)], away)))
+
+        other = _closest_symmetric_yaw(nearest + math.pi / 2, _yaw(s["tcp_quat"]), math.pi)
+        return other if clash(other) < clash(nearest) - 0.2 else nearest
+
     def reset(self, env, rng: np.random.Generator) -> None:
         super().reset(env, rng)
         self.carry_height = float(rng.uniform(0.05, 0.09))  # clearance of the held cube over the target
@@ -252,7 +269,7 @@ class PushCubeExpert(ManiSkillCubeExpert):
     def reset(self, env, rng: np.random.Generator) -> None:
         super().reset(env, rng)
         self.standoff = float(rng.uniform(0.015, 0.03))  # gap behind the cube before pushing
-        self.push_height = float(rng.uniform(0.012, 0.02))  # TCP height while pushing
+        self.push_height = float(rng.uniform(0.022, 0.032))  # TCP height while pushing (higher reaches farther)
         self.stop_radius = float(rng.uniform(0.02, 0.05))  # stop once the cube is this close to the goal
         self.phase = "behind"
 
