@@ -428,12 +428,54 @@ class RobosuiteEnv(gym.Env):
             self._env.close()
             self._env = None
 
+    # -- feature names (dataset metadata; the recorder reads these when present) -------------
+    @property
+    def agent_pos_names(self) -> list[str]:
+        gripper_dims, joints = ROBOT_DIMS[self.cfg.robot]
+        return (
+            [f"eef_pos_{a}" for a in "xyz"]
+            + [f"eef_quat_{a}" for a in "xyzw"]
+            + [f"gripper_qpos_{i}" for i in range(gripper_dims)]
+            + [f"joint_pos_{i}" for i in range(joints)]
+        )
+
+    @property
+    def action_names(self) -> list[str]:
+        mode = self.cfg.control_mode
+        if mode in ("OSC_POSE", "IK_POSE"):
+            arm = ["dx", "dy", "dz", "drx", "dry", "drz"]
+        elif mode == "OSC_POSITION":
+            arm = ["dx", "dy", "dz"]
+        else:
+            arm = [f"joint_{i}" for i in range(ROBOT_DIMS[self.cfg.robot][1])]
+        return arm + ["gripper"]
+
+    @property
+    def environment_state_names(self) -> list[str] | None:
+        """Names of the ``object-state`` entries, from robosuite's active object observables."""
+        env = self.sim_env
+        names: list[str] = []
+        for name, obs in env._observables.items():
+            if obs.modality == "object" and obs.is_enabled() and obs.is_active():
+                dim = int(np.prod(np.shape(obs.obs))) if obs.obs is not None else 0
+                names += [f"{name}_{i}" for i in range(dim)]
+        return names if len(names) == self.cfg.object_state_dim else None
+
     # -- privileged state for scripted experts ----------------------------------------------
+    def _finger_axis(self) -> np.ndarray:
+        """World-frame unit vector from the left to the right finger pad (the closing direction)."""
+        env = self._env
+        gripper = env.robots[0].gripper["right"]
+        pads = [gripper.important_geoms[k][0] for k in ("left_fingerpad", "right_fingerpad")]
+        left, right = (np.array(env.sim.data.geom_xpos[env.sim.model.geom_name2id(g)]) for g in pads)
+        return (right - left) / max(np.linalg.norm(right - left), 1e-9)
+
     def privileged_state(self) -> dict[str, np.ndarray]:
         """World-frame simulator state for scripted experts (never part of a policy input).
 
         Keys: ``eef_pos`` (3), ``eef_quat`` (4, xyzw; the controller's grip site), ``base_pos`` (3),
-        ``base_quat`` (4, xyzw; frame of OSC deltas), ``gripper_qpos``, ``table_height`` (1), and
+        ``base_quat`` (4, xyzw; frame of OSC deltas), ``gripper_qpos``, ``table_height`` (1),
+        ``finger_axis`` (3, unit vector between the finger pads: the closing direction), and
         per task: Lift ``cube_pos``/``cube_quat``/``cube_half_size`` and ``grasped`` (1, 0/1);
         Stack ``cubeA_*``/``cubeB_*`` and ``grasped`` (cube A held).
         """
@@ -453,6 +495,7 @@ class RobosuiteEnv(gym.Env):
             "base_quat": T.mat2quat(np.array(data.body_xmat[base_body]).reshape(3, 3)),
             "gripper_qpos": np.array(data.qpos[robot._ref_gripper_joint_pos_indexes["right"]]),
             "table_height": np.array([env.model.mujoco_arena.table_offset[2]]),
+            "finger_axis": self._finger_axis(),
         }
         objects = {"Lift": {"cube": "cube"}, "Stack": {"cubeA": "cubeA", "cubeB": "cubeB"}}.get(self.task, {})
         for name, attr in objects.items():

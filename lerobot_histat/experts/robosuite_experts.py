@@ -123,10 +123,31 @@ class _CubeExpert(ScriptedExpert):
         return np.clip(action, -1.0, 1.0).astype(np.float32)
 
     def _grasp_rot(self, s: dict) -> Rotation:
-        """Top-down orientation turned by the least yaw that lines the fingers up with cube faces."""
-        eef_yaw = _yaw_of(Rotation.from_quat(s["eef_quat"]))
+        """Top-down orientation whose fingers line up with the cube's faces.
+
+        Of the two such yaws within 90 deg of the start heading, take the smaller turn, unless
+        another object is close: then close the fingers at right angles to it so that the outer
+        finger does not come down on it.
+        """
         cube_yaw = _yaw_of(Rotation.from_quat(s[f"{self.pick}_quat"]))
-        return _top_down(eef_yaw + _wrap_quarter(cube_yaw - eef_yaw) + self.p.yaw_noise)
+        yaw = self.ref_yaw + _wrap_quarter(cube_yaw - self.ref_yaw)
+        near = self._neighbour(s)
+        if near is not None:
+            # heading of the closing axis relative to the site's x axis (constant per gripper)
+            delta = np.arctan2(s["finger_axis"][1], s["finger_axis"][0]) - _yaw_of(Rotation.from_quat(s["eef_quat"]))
+            away = near / np.linalg.norm(near)
+
+            def along(y: float) -> float:
+                return abs(np.cos(y + delta) * away[0] + np.sin(y + delta) * away[1])
+
+            alt = yaw + (np.pi / 2 if yaw <= self.ref_yaw else -np.pi / 2)
+            if along(alt) < along(yaw):
+                yaw = alt
+        return _top_down(yaw + self.p.yaw_noise)
+
+    def _neighbour(self, s: dict) -> np.ndarray | None:
+        """xy vector from the picked cube to an object close enough to be hit by a finger, if any."""
+        return None
 
     def _set(self, phase: str) -> None:
         logger.debug("phase %s -> %s", self.phase, phase)
@@ -138,6 +159,7 @@ class _CubeExpert(ScriptedExpert):
         self.phase_steps += 1
         if self.phase == "wait":
             self.hold_rot = Rotation.from_quat(s["eef_quat"])
+            self.ref_yaw = _yaw_of(self.hold_rot)
             if self.phase_steps > self.p.start_delay:
                 self._set("approach")
             return self._goto(s, s["eef_pos"], self.hold_rot, -1.0, env)
@@ -209,6 +231,10 @@ class RobosuiteStackExpert(_CubeExpert):
 
     tasks = (("robosuite", "Stack"),)
     pick = "cubeA"
+
+    def _neighbour(self, s: dict) -> np.ndarray | None:
+        d = s["cubeB_pos"][:2] - s["cubeA_pos"][:2]
+        return d if np.linalg.norm(d) < 0.10 else None
 
     def _after_lift(self, s: dict, env) -> np.ndarray:
         a, b = s["cubeA_pos"], s["cubeB_pos"]
