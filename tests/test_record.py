@@ -396,3 +396,38 @@ def test_real_env_configs_reject_bad_options(env_type, kwargs, message):
     cls = _real_env_config(env_type)
     with pytest.raises(ValueError, match=message):
         cls(**kwargs)
+
+
+def test_compaction_keeps_values_and_survives_interruption(tmp_path):
+    root = tmp_path / "ds"
+    cfg = make_cfg(root, num_episodes=3, extra_tasks=["Push-v0"], compact=False, use_videos=True,
+                   env_obs_type="pixels_agent_pos", env_observation_height=64, env_observation_width=64)
+    rec.record_dataset(cfg, expert_factory=fake_expert_factory)
+    assert rec.data_file_count(root) == 6
+    before = load(root)
+    cols = ["observation.state", "observation.environment_state", "action", "episode_index", "task_index", "index"]
+    want = {c: np.asarray(before.hf_dataset[c]) for c in cols}
+    frames = [before[i]["observation.images.cam0"].numpy() for i in (0, len(before) - 1)]
+    sidecar = (root / rec.SIDECAR).read_text()
+
+    assert rec.compact_dataset(root, "local/fake")
+    assert rec.data_file_count(root) == 1
+    assert len(list((root / "videos" / "observation.images.cam0").glob("*/*.mp4"))) == 1
+    after = load(root)
+    assert after.num_episodes == 6 and list(after.meta.tasks.index) == list(before.meta.tasks.index)
+    for c in cols:
+        np.testing.assert_array_equal(np.asarray(after.hf_dataset[c]), want[c])
+    for i, f in zip((0, len(after) - 1), frames):
+        np.testing.assert_allclose(after[i]["observation.images.cam0"].numpy(), f, atol=1e-6)
+    assert (root / rec.SIDECAR).read_text() == sidecar
+    assert not rec.compact_dataset(root, "local/fake"), "nothing left to compact"
+
+    # A compaction killed between its two renames: the next run puts the dataset back and goes on.
+    tmp, old = rec._compaction_paths(root)
+    os.replace(root, old)
+    tmp.mkdir()
+    reports = rec.record_dataset(make_cfg(root, num_episodes=4, extra_tasks=["Push-v0"], use_videos=True,
+                                          env_obs_type="pixels_agent_pos", env_observation_height=64,
+                                          env_observation_width=64), expert_factory=fake_expert_factory)
+    assert [r.total for r in reports] == [4, 4] and not old.exists() and not tmp.exists()
+    assert load(root).num_episodes == 8 and rec.data_file_count(root) == 1

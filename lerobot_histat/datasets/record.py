@@ -82,6 +82,9 @@ class RecordConfig:
     env_state_pad_to: int = 0
     #: video codec for camera streams (LeRobot's default is libsvtav1)
     vcodec: str = "libsvtav1"
+    #: when every task has its episodes, merge the one-file-per-episode checkpoints into LeRobot's usual
+    #: large files (reading a dataset of many small files is slow); done in a copy, swapped in atomically
+    compact: bool = True
 
     def __post_init__(self) -> None:
         if self.num_episodes < 0:
@@ -247,6 +250,92 @@ def recover_interrupted(root: Path) -> list[str]:
     for a in actions:
         logger.warning("recovering %s: %s", root, a)
     return actions
+
+
+# -- compaction ------------------------------------------------------------------------------------------
+def _compaction_paths(root: Path) -> tuple[Path, Path]:
+    return root.parent / f".{root.name}.compacting", root.parent / f".{root.name}.precompact"
+
+
+def recover_compaction(root: Path) -> None:
+    """Finish or undo a compaction that was interrupted (see :func:`compact_dataset`)."""
+    tmp, old = _compaction_paths(root)
+    if old.exists():
+        if not root.exists() or not (root / "meta" / "info.json").exists():
+            if root.exists():
+                root.rmdir()  # empty: the swap stopped between its two renames
+            os.replace(old, root)  # killed between the two renames: the original comes back
+            logger.warning("restored %s from an interrupted compaction", root)
+        else:
+            shutil.rmtree(old)  # killed after the swap: the old copy is no longer needed
+    if tmp.exists():
+        shutil.rmtree(tmp)  # an unfinished copy; the original was never touched
+
+
+def data_file_count(root: Path) -> int:
+    return len(list((root / "data").glob("*/*.parquet")))
+
+
+def _fix_episode_file_indices(root: Path) -> None:
+    """Make ``meta/episodes/{chunk,file}_index`` name the file each row is in.
+
+    lerobot 0.6.1's ``aggregate_datasets`` copies these two columns from the source unchanged, so after
+    packing they point at files that do not exist; a later aggregate (or our next compaction) then fails.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    for path in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
+        chunk = int(path.parent.name.removeprefix("chunk-"))
+        file = int(path.stem.removeprefix("file-"))
+        table = pq.read_table(path)
+        for name, value in (("meta/episodes/chunk_index", chunk), ("meta/episodes/file_index", file)):
+            i = table.schema.get_field_index(name)
+            if i >= 0:
+                column = pa.array([value] * table.num_rows, type=table.schema.field(name).type)
+                table = table.set_column(i, name, column)
+        pq.write_table(table, path)
+
+
+def compact_dataset(root: Path, repo_id: str) -> bool:
+    """Rewrite the dataset at ``root`` with LeRobot's ``aggregate_datasets`` into few large files.
+
+    The copy is built beside ``root``, checked (episode/frame/task counts), then swapped in with two
+    renames; an interruption at any point leaves either the original or the compacted dataset, which
+    :func:`recover_compaction` sorts out on the next run. Returns False when there was nothing to do.
+    """
+    from lerobot.datasets.aggregate import aggregate_datasets
+    from lerobot.datasets.io_utils import load_info
+
+    if data_file_count(root) <= 1:
+        return False
+    recover_compaction(root)
+    tmp, old = _compaction_paths(root)
+    logger.info("compacting %s (%d data files)", root, data_file_count(root))
+    aggregate_datasets([repo_id], repo_id, roots=[root], aggr_root=tmp)
+    _fix_episode_file_indices(tmp)
+    a, b = load_info(root), load_info(tmp)
+    if (a.total_episodes, a.total_frames, a.total_tasks) != (b.total_episodes, b.total_frames, b.total_tasks):
+        shutil.rmtree(tmp)
+        raise RuntimeError(
+            f"compaction of {root} changed the counts ({a.total_episodes}/{a.total_frames}/{a.total_tasks} -> "
+            f"{b.total_episodes}/{b.total_frames}/{b.total_tasks}); the original is kept unchanged"
+        )
+    for extra in (SIDECAR, INTERRUPTED_DIR):  # our own files travel with the dataset
+        if (root / extra).exists():
+            dest = tmp / extra
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            (shutil.copytree if (root / extra).is_dir() else shutil.copy2)(root / extra, dest)
+    os.replace(root, old)
+    os.replace(tmp, root)
+    shutil.rmtree(old)
+    # LeRobot keeps a process-wide video decoder cache keyed by path; the paths now hold other videos.
+    from lerobot.datasets import video_utils
+
+    cache = getattr(video_utils, "_default_decoder_cache", None)
+    if cache is not None and hasattr(cache, "clear"):
+        cache.clear()
+    return True
 
 
 # -- the sidecar with attempt counters ---------------------------------------------------------------------
@@ -516,6 +605,7 @@ def record_dataset(cfg: RecordConfig, expert_factory: Callable | None = None) ->
     from tqdm.auto import tqdm
 
     root = cfg.root_path
+    recover_compaction(root)
     tasks = cfg.tasks
     env_cfgs = [cfg.env if t == cfg.env.task else task_env_config(cfg.env, t) for t in tasks]
     state = inspect_root(root)  # refuses non-dataset folders before any env is built
@@ -549,6 +639,8 @@ def record_dataset(cfg: RecordConfig, expert_factory: Callable | None = None) ->
     finally:
         for rec in recorders:
             rec.close()
+    if cfg.compact and all(r.total >= cfg.num_episodes for r in reports):
+        compact_dataset(root, cfg.repo_id)
     return reports
 
 
