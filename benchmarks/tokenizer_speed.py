@@ -229,34 +229,8 @@ def print_table(rows: list[dict], peak: float, small: float) -> None:
     print(f"matmul rate: 2048^3 GEMM {peak:.1f} GFLOP/s, small-layer GEMM {small:.1f} GFLOP/s (float32)")
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="few repeats, for a smoke run")
-    ap.add_argument("--batch", type=int, default=256)
-    ap.add_argument("--seq-len", type=int, default=16)
-    ap.add_argument("--action-dim", type=int, default=7)
-    ap.add_argument("--warmup", type=int, default=None)
-    ap.add_argument("--repeats", type=int, default=None)
-    ap.add_argument("--tokenizers", nargs="*", default=ORDER, help=f"subset of {ORDER}")
-    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1,
-                    help="torch threads (default: all cores, os.cpu_count())")
-    ap.add_argument("--profile", action="store_true", help="profile HiST-AT even if it meets its targets")
-    ap.add_argument("--out", type=Path, default=Path("results/tokenizer_speed.json"))
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    logging.getLogger("lerobot_histat").setLevel(logging.WARNING)
-
-    if args.threads < 1:
-        ap.error(f"--threads must be >= 1, got {args.threads}")
-    torch.set_num_threads(args.threads)
-    warmup = args.warmup if args.warmup is not None else (1 if args.quick else 3)
-    repeats = args.repeats if args.repeats is not None else (3 if args.quick else 15)
-    unknown = [n for n in args.tokenizers if n not in REGISTRY]
-    if unknown:
-        ap.error(f"unknown tokenizers {unknown}; registered: {sorted(REGISTRY)}")
-    if args.out.exists() and args.out.is_dir():
-        ap.error(f"--out {args.out} is a directory; give a file path")
-
+def run_once(args: argparse.Namespace, threads: int, warmup: int, repeats: int) -> dict[str, object]:
+    """All measurements with ``threads`` torch threads: GEMM rates, every tokenizer, both targets."""
     b, s, d = args.batch, args.seq_len, args.action_dim
     acts = smooth_actions(b, s, d, seed=0)
     ts = torch.linspace(0, 1, s).expand(b, s).contiguous()
@@ -264,8 +238,9 @@ def main(argv: list[str] | None = None) -> int:
     fit_acts = smooth_actions(n_ep, ep_len, d, seed=1).reshape(-1, d)
     fit_data = (fit_acts, torch.arange(n_ep).repeat_interleave(ep_len))
 
-    machine = machine_info()
-    logger.info("matmul rates (float32, %d threads)", torch.get_num_threads())
+    torch.set_num_threads(threads)
+    load_before = list(os.getloadavg())
+    logger.info("run with %d torch threads: matmul rates (float32)", torch.get_num_threads())
     gemm_peak = gemm_rate(2048, 2048, 2048, warmup=2 if args.quick else 3, repeats=3 if args.quick else 10)
     gemm_small = gemm_rate(b * s, 208, 208, warmup=warmup, repeats=repeats)
 
@@ -286,6 +261,7 @@ def main(argv: list[str] | None = None) -> int:
         r["encode_frac_small"] = r["encode_gflops"] / small
         r["train_frac_peak"] = r["train_gflops"] / peak
         r["train_frac_small"] = r["train_gflops"] / small
+    print(f"\n== {threads} torch thread(s); load average before {load_before[0]:.1f}, after {load_after[0]:.1f} ==")
     print_table(rows, peak, small)
 
     by = {r["name"]: r for r in rows}
@@ -373,17 +349,58 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {o['op']:<40} {o['self_cpu_ms_per_call']:8.3f} ms  {o['share']:6.1%}  "
                       f"x{o['calls_per_iter']:.0f}")
 
-    result = {
-        "benchmark": "tokenizer_speed",
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
-        "machine": {**machine, "load_average_after_timings": load_after},
-        "settings": {"batch": b, "seq_len": s, "action_dim": d, "warmup": warmup, "repeats": repeats,
-                     "quick": args.quick, "dtype": "float32", "device": "cpu",
-                     "optimizer": "AdamW(lr=1e-3, weight_decay=1e-4)"},
+    return {
+        "threads": threads,
+        "load_average_before": load_before,
+        "load_average_after_timings": load_after,
         "matmul": {"gemm_2048": gemm_peak, "gemm_small": gemm_small, "gemm_small_after": gemm_small_after},
         "tokenizers": rows,
         "targets": targets,
         "profiles": profiles,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="few repeats, for a smoke run")
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--seq-len", type=int, default=16)
+    ap.add_argument("--action-dim", type=int, default=7)
+    ap.add_argument("--warmup", type=int, default=None)
+    ap.add_argument("--repeats", type=int, default=None)
+    ap.add_argument("--tokenizers", nargs="*", default=ORDER, help=f"subset of {ORDER}")
+    ap.add_argument("--threads", type=int, nargs="+", default=[os.cpu_count() or 1],
+                    help="torch thread counts, one full run each (default: all cores, os.cpu_count()); "
+                    "the first is the headline run")
+    ap.add_argument("--profile", action="store_true", help="profile HiST-AT even if it meets its targets")
+    ap.add_argument("--out", type=Path, default=Path("results/tokenizer_speed.json"))
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("lerobot_histat").setLevel(logging.WARNING)
+
+    if min(args.threads) < 1:
+        ap.error(f"--threads must be >= 1, got {args.threads}")
+    warmup = args.warmup if args.warmup is not None else (1 if args.quick else 3)
+    repeats = args.repeats if args.repeats is not None else (3 if args.quick else 15)
+    unknown = [n for n in args.tokenizers if n not in REGISTRY]
+    if unknown:
+        ap.error(f"unknown tokenizers {unknown}; registered: {sorted(REGISTRY)}")
+    if args.out.exists() and args.out.is_dir():
+        ap.error(f"--out {args.out} is a directory; give a file path")
+
+    machine = machine_info()
+    runs = [run_once(args, t, warmup, repeats) for t in args.threads]
+    b, s, d = args.batch, args.seq_len, args.action_dim
+    result = {
+        "benchmark": "tokenizer_speed",
+        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "machine": machine,
+        "settings": {"batch": b, "seq_len": s, "action_dim": d, "warmup": warmup, "repeats": repeats,
+                     "quick": args.quick, "dtype": "float32", "device": "cpu",
+                     "optimizer": "AdamW(lr=1e-3, weight_decay=1e-4)"},
+        # The first thread count (default: all cores) is the headline run; all runs are in "runs".
+        **{k: runs[0][k] for k in ("threads", "matmul", "tokenizers", "targets", "profiles")},
+        "runs": runs,
         "notes": [
             "FLOPs per action come from each tokenizer's flops_per_action (2 x multiply-adds; see their "
             "docstrings for what each counts). FAST's BPE is string work and is not counted in FLOPs; "
@@ -392,6 +409,8 @@ def main(argv: list[str] | None = None) -> int:
             "step is forward + a zero backward + AdamW over their embedding tables.",
             "fractions: achieved GFLOP/s = flops_per_action x actions/s, divided by the GEMM rate "
             "measured in this run (gemm_2048 = peak, gemm_small = (B*S x 208) @ (208 x 208)).",
+            "paired_* values time the two sides back to back, alternating, and take the median of the "
+            "per-pair ratios: on a shared machine they are steadier than ratios of separately taken medians.",
         ],
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
