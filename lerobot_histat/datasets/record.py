@@ -35,6 +35,7 @@ Behaviour worth knowing:
 # No `from __future__ import annotations`: lerobot's parser.wrap reads the real RecordConfig type
 # from record_cli's annotations.
 import dataclasses
+import hashlib
 import json
 import logging
 import os
@@ -530,16 +531,20 @@ def fast_load_episodes(local_dir: Path):
     if not paths:
         raise FileNotFoundError(f"no episode metadata under {local_dir}/meta/episodes")
     tables = []
+    digest = hashlib.sha256()
     for path in paths:
         st = path.stat()
         key = (st.st_size, st.st_mtime_ns)
+        digest.update(f"{path}:{key}".encode())
         hit = _EPISODE_TABLES.get(str(path))
         if hit is None or hit[0] != key:
             table = pq.read_table(path)
             table = table.select([c for c in table.column_names if not c.startswith("stats/")])
             hit = _EPISODE_TABLES[str(path)] = (key, table)
         tables.append(hit[1])
-    return datasets.Dataset(InMemoryTable(pa.concat_tables(tables, promote_options="default")))
+    table = pa.concat_tables(tables, promote_options="default").combine_chunks()
+    # An explicit fingerprint: without one `datasets` pickles the whole table to hash it (seconds).
+    return datasets.Dataset(InMemoryTable(table), fingerprint=digest.hexdigest()[:32])
 
 
 class DatasetHandle:
