@@ -58,6 +58,14 @@ class ICRTHistatPolicy(PreTrainedPolicy):
 
     def __init__(self, config: ICRTHistatConfig, dataset_stats: dict[str, dict[str, Any]] | None = None,
                  dataset_meta=None, **kwargs):
+        if not isinstance(config, ICRTHistatConfig):
+            # from_pretrained builds the config from config.json's "type" and hands it over unchecked.
+            other = getattr(config, "type", "?")
+            raise TypeError(
+                f"ICRTHistatPolicy needs an ICRTHistatConfig (policy type 'icrt_histat'), got "
+                f"{type(config).__name__} (policy type {other!r}); load that checkpoint with its own class: "
+                f"lerobot.policies.factory.get_policy_class({other!r}).from_pretrained(path)"
+            )
         super().__init__(config)
         config.validate_features()
         self.config = config
@@ -293,6 +301,11 @@ class ICRTHistatPolicy(PreTrainedPolicy):
 
         # Prompt tokens.
         if cfg.use_prompt:
+            if "episode_index" not in batch or "task_index" not in batch:
+                raise ValueError(
+                    "training with prompts needs batch['episode_index'] and batch['task_index'] (LeRobotDataset "
+                    "provides them) to draw another episode of the same task; or set --policy.use_prompt=false"
+                )
             prompt, _ = self._get_train_bank().sample(batch["episode_index"].cpu(), batch["task_index"].cpu())
             prompt = {k: v.to(device) for k, v in self.normalize(prompt).items()}
             p_obs, p_act, p_valid, p_out = self._prompt_tokens(prompt)
@@ -304,7 +317,6 @@ class ICRTHistatPolicy(PreTrainedPolicy):
             x, valid, prompt_len = q_x, q_v, 0
         h = self.decoder(x, self._positions(valid), valid)
         self._last_layout = {"prompt_len": prompt_len, "query_obs": torch.arange(prompt_len, x.shape[1], 2)}
-        self._last_hidden = h
         pred = self.head(h[:, prompt_len::2]).view(B, N, C, A)
 
         # Targets: query step i -> actions i .. i+C-1 (after the L-1 history actions).
