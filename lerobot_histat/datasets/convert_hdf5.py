@@ -29,6 +29,12 @@ input file) or ``--task``, else the known description of ``env_args.env_name`` (
 table), else the env name itself. Several files -> several tasks in one dataset (one ``task_index``
 each). ``meta/histat_conversion.json`` records the source file and demo of every episode.
 
+To get exactly the observations of our ``--env.type=robosuite`` env (e.g. to evaluate a policy trained
+on converted demos there), use ``--state_keys='[robot0_eef_pos,robot0_eef_quat,robot0_gripper_qpos,
+robot0_joint_pos]'`` (the env's ``agent_pos`` order; ``object`` is its ``environment_state``) and
+``--flip_images=true`` when the file holds robosuite's default OpenGL-convention (upside-down) frames,
+which the env flips upright.
+
 Every file is checked completely (keys, lengths, shapes, robots) before anything is written; the output
 root must be new or empty.
 """

@@ -20,8 +20,10 @@ Behaviour worth knowing:
   re-opened with ``LeRobotDataset.resume``; a crash or ``kill -9`` loses at most the episode being
   recorded. On the next run, traces of an interrupted episode (unreadable trailing metadata file,
   counters in ``info.json`` that ran ahead) are repaired; the files set aside go to
-  ``<root>/.interrupted/`` (nothing is deleted). Each episode therefore lives in its own parquet/mp4
-  file; ``--checkpoint_every=N`` trades durability for fewer files.
+  ``<root>/.interrupted/`` (nothing is deleted). While recording, each episode therefore lives in its
+  own parquet/mp4 files; when a run completes every task, they are packed into LeRobot's usual large
+  files with ``aggregate_datasets`` (built in a copy beside the root, swapped in by two renames;
+  ``--compact=false`` skips it). ``--checkpoint_every=N`` trades durability for fewer checkpoints.
 * Seeds: attempt ``a`` of a task resets the env with ``seed + a`` and seeds the expert's rng with it;
   attempts are counted in ``<root>/meta/histat_recording.json`` (written before each attempt), so a
   resumed run never repeats a seed.
