@@ -6,6 +6,7 @@ tests/test_hub_card.py and tests/test_distributed_train.py.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import subprocess
@@ -84,8 +85,24 @@ def subprocess_env(**extra: str) -> dict[str, str]:
         TOKENIZERS_PARALLELISM="false",
         PYTHONUNBUFFERED="1",
     )
+    # One intra-op thread per process: these runs are tiny, and two OpenMP threads per process stall
+    # badly when other processes share the machine's two cores (measured: ~10x slower per step).
+    env.setdefault("OMP_NUM_THREADS", "1")
     env.update(extra)
     return env
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Temporarily run this process's torch ops on ``n`` threads (restored afterwards)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def run_logged(cmd: list[str], log_path: Path, timeout: float, env: dict[str, str] | None = None) -> str:
@@ -106,3 +123,17 @@ def last_checkpoint(output_dir: Path) -> Path:
     path = Path(output_dir) / "checkpoints" / "last" / "pretrained_model"
     assert path.is_dir(), f"no checkpoint at {path}; lerobot-train did not save one"
     return path
+
+
+def train_in_process(args: list[str]) -> None:
+    """LeRobot's own ``lerobot-train`` code path (plugin discovery, draccus parsing, ``train``) in this
+    process: the same as the console script minus the interpreter start-up (~10 s on 2 busy cores)."""
+    import draccus
+    from lerobot.configs.train import TrainPipelineConfig
+    from lerobot.scripts.lerobot_train import train
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    register_third_party_plugins()
+    cfg = draccus.parse(config_class=TrainPipelineConfig, args=args)
+    with torch_threads(1):  # as the subprocesses run (see subprocess_env)
+        train(cfg)

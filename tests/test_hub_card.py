@@ -21,7 +21,7 @@ import pytest
 import torch
 import yaml
 
-from _integration_common import DATASET_KW, cli_args
+from _integration_common import DATASET_KW, cli_args, train_in_process
 
 REPO_ID = "histat-tests/icrt_histat_card"
 TRAIN_REPO = "local/it_hub"
@@ -84,23 +84,11 @@ def dataset_root(tmp_path_factory):
     return root
 
 
-def _train_in_process(args: list[str]) -> None:
-    """LeRobot's own ``lerobot-train`` entry point, minus the process boundary."""
-    import draccus
-    from lerobot.configs.train import TrainPipelineConfig
-    from lerobot.scripts.lerobot_train import train
-    from lerobot.utils.import_utils import register_third_party_plugins
-
-    register_third_party_plugins()
-    cfg = draccus.parse(config_class=TrainPipelineConfig, args=args)
-    train(cfg)
-
-
 def test_push_to_hub_writes_complete_repo_with_model_card(tmp_path, dataset_root, offline_hub):
     out = tmp_path / "train_out"
     args = cli_args(dataset_root, TRAIN_REPO, out, "histat",
                     **{"policy.push_to_hub": "true", "policy.repo_id": REPO_ID})
-    _train_in_process(args)
+    train_in_process(args)
 
     # One model upload (weights, configs, card) and one per processor, all to our repo.
     assert {u["repo_id"] for u in offline_hub.uploads} == {REPO_ID}, offline_hub.uploads

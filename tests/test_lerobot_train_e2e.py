@@ -1,7 +1,9 @@
 """End to end with LeRobot's real tools: ``lerobot-train --policy.type=icrt_histat`` for each tokenizer.
 
-For every tokenizer the real ``lerobot-train`` console script runs in a subprocess (offline, CPU,
-3 steps) on a small synthetic multi-task LeRobotDataset written to a temp dir. Then, in this process:
+For every tokenizer LeRobot's training runs (offline, CPU, 3 steps) on a small synthetic multi-task
+LeRobotDataset written to a temp dir -- either the real ``lerobot-train`` console script in a subprocess
+(``-cli``) or the same ``lerobot.scripts.lerobot_train.train`` in this process (``-inproc``, which
+saves the interpreter start-up). Then, in this process:
 
 - the checkpoint (``checkpoints/last/pretrained_model``) holds config, safetensors weights, train
   config and both processors;
@@ -11,7 +13,8 @@ For every tokenizer the real ``lerobot-train`` console script runs in a subproce
 - two independent reloads give bit-identical actions for identical inputs on a NEW episode (not in
   the training data) with a prompt chosen by task text, and a different task's prompt changes them.
 
-The default (fast) tier runs the CLI for histat, fast and bin; all seven are ``@pytest.mark.slow``.
+Default tier: the CLI for histat, fast and bin, in-process for lipvq, vq, lfq and mlp. The CLI for
+all seven is ``@pytest.mark.slow``.
 """
 
 from __future__ import annotations
@@ -23,17 +26,28 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from _integration_common import ALL_TOKENIZERS, DATASET_KW, LEROBOT_TRAIN, cli_args, last_checkpoint, run_logged
+from _integration_common import (
+    ALL_TOKENIZERS,
+    DATASET_KW,
+    LEROBOT_TRAIN,
+    cli_args,
+    last_checkpoint,
+    run_logged,
+    train_in_process,
+)
 
-FAST_TIER = ("histat", "fast", "bin")
+CLI_TIER = ("histat", "fast", "bin")  # real console script in the default tier; the rest in-process
 TRAIN_REPO = "local/it_e2e"
 N_STEPS_NEW_EPISODE = 6  # select_action calls on the new episode (> chunk_size: chunks overlap in the ensemble)
 
 
 def _params():
     for tok in ALL_TOKENIZERS:
-        marks = () if tok in FAST_TIER else (pytest.mark.slow,)
-        yield pytest.param(tok, marks=marks, id=tok)
+        if tok in CLI_TIER:
+            yield pytest.param(tok, "cli", id=f"{tok}-cli")
+        else:
+            yield pytest.param(tok, "inproc", id=f"{tok}-inproc")
+            yield pytest.param(tok, "cli", marks=pytest.mark.slow, id=f"{tok}-cli")
 
 
 @pytest.fixture(scope="module")
@@ -55,13 +69,24 @@ def train_runs(tmp_path_factory):
     return {"base": tmp_path_factory.mktemp("e2e_runs")}
 
 
-def _train(tok: str, datasets, train_runs) -> tuple[Path, str]:
-    if tok not in train_runs:
-        out = train_runs["base"] / tok
-        cmd = [str(LEROBOT_TRAIN), *cli_args(datasets[0], TRAIN_REPO, out, tok)]
-        log = run_logged(cmd, train_runs["base"] / f"{tok}.log", timeout=600)
-        train_runs[tok] = (out, log)
-    return train_runs[tok]
+def _train(tok: str, datasets, train_runs, mode: str = "cli") -> tuple[Path, str | None]:
+    """Output dir and log (None in-process: LeRobot's init_logging takes over the root logger)."""
+    key = (tok, mode)
+    if key not in train_runs:
+        out = train_runs["base"] / f"{tok}-{mode}"
+        args = cli_args(datasets[0], TRAIN_REPO, out, tok)
+        try:
+            if mode == "cli":
+                log = run_logged([str(LEROBOT_TRAIN), *args], train_runs["base"] / f"{tok}.log", timeout=600)
+            else:
+                train_in_process(args)
+                log = None
+            train_runs[key] = (out, log)
+        except Exception as e:  # noqa: BLE001
+            train_runs[key] = e  # a failed run is not retried by the next test that needs it
+    if isinstance(train_runs[key], Exception):
+        raise train_runs[key]
+    return train_runs[key]
 
 
 def new_episode_frames(heldout, n_steps: int) -> tuple[str, list[dict]]:
@@ -103,11 +128,13 @@ def load(ckpt: Path):
     return policy, pre, post
 
 
-@pytest.mark.parametrize("tok", _params())
-def test_lerobot_train_checkpoint_reload_and_prompted_actions(tok, datasets, train_runs):
-    out, log = _train(tok, datasets, train_runs)
-    assert "Effective batch size: 2 x 1 = 2" in log
+@pytest.mark.parametrize(("tok", "mode"), _params())
+def test_lerobot_train_checkpoint_reload_and_prompted_actions(tok, mode, datasets, train_runs):
+    out, log = _train(tok, datasets, train_runs, mode)
+    if log is not None:
+        assert "Effective batch size: 2 x 1 = 2" in log
     ckpt = last_checkpoint(out)
+    assert json.loads((ckpt.parent / "training_state" / "training_step.json").read_text())["step"] == 3
 
     # --- what lerobot-train wrote ---------------------------------------------------------------
     files = {p.name for p in ckpt.iterdir()}

@@ -1,0 +1,303 @@
+"""CPU latency of the icrt_histat policy against LeRobot's ACT, measured in the same run.
+
+What is measured (all on the CPU, ``torch.get_num_threads()`` threads, printed with the machine):
+
+1. ``select_action`` per step with the DEFAULT icrt_histat model config and state observations
+   (``observation.state`` + ``observation.environment_state``), for prompts of 100 and 400 steps: after
+   ``reset()`` + ``set_prompt()`` the first call (prompt encoding into the KV cache) is timed on its own,
+   then N further calls, one per new observation; median and p90 per step. Only the prompt/context caps
+   are raised from the defaults (``max_prompt_steps``, ``max_seq_len``) so that a 400-step prompt plus the
+   N steps fit without truncation; the network is the default one.
+2. Baseline: LeRobot's ``ACTPolicy`` with its default config and the same observation/action sizes,
+   ``select_action`` with its action queue (one network call per ``n_action_steps``=100 steps), average
+   (mean) per step over the same N steps -- and its median/p90 too.
+3. One full training step (forward + backward + optimizer step + zero_grad, the policy's own param
+   groups and AdamW preset) of icrt_histat for each of the seven tokenizers, on one fixed batch drawn by
+   LeRobot's DataLoader from a synthetic state-only LeRobotDataset (the prompt-bank draw is part of the
+   step). Tokenizers are timed round-robin so that drift hits all alike; samples/s = batch / median step.
+
+Targets: (1) <= 5 ms per step with a 100-step prompt; 400-step <= 1.5x the 100-step; (3) HiST-AT step
+<= 1.05x the LipVQ-VAE step.
+
+    python benchmarks/policy_latency.py            # full run
+    python benchmarks/policy_latency.py --quick    # fewer repetitions (about a minute)
+
+Writes ``results/policy_latency.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+logger = logging.getLogger("policy_latency")
+
+STATE_DIM, ENV_DIM, ACTION_DIM = 8, 10, 7
+TOKENIZERS = ("histat", "lipvq", "vq", "lfq", "fast", "bin", "mlp")
+RESULTS = Path(__file__).resolve().parents[1] / "results" / "policy_latency.json"
+
+
+# -- helpers ------------------------------------------------------------------------------------------
+def machine_info() -> dict:
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import lerobot
+
+    return {
+        "cpu": cpu,
+        "load_average_1_5_15min": list(os.getloadavg()),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "lerobot": lerobot.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+    }
+
+
+def summary_ms(times_s: list[float]) -> dict:
+    a = np.asarray(times_s) * 1e3
+    return {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)), "mean_ms": float(a.mean()),
+            "n": int(a.size)}
+
+
+def features():
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    inputs = {
+        "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
+        "observation.environment_state": PolicyFeature(type=FeatureType.ENV, shape=(ENV_DIM,)),
+    }
+    outputs = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
+    return inputs, outputs
+
+
+def unit_stats() -> dict:
+    """mean 0 / std 1 / min -1 / max 1 statistics: the benchmark's observations are already standardised."""
+    out = {}
+    for key, dim in (("observation.state", STATE_DIM), ("observation.environment_state", ENV_DIM),
+                     ("action", ACTION_DIM)):
+        out[key] = {"mean": np.zeros(dim, np.float32), "std": np.ones(dim, np.float32),
+                    "min": -np.ones(dim, np.float32), "max": np.ones(dim, np.float32)}
+    return out
+
+
+def observations(n: int, seed: int) -> list[dict]:
+    g = torch.Generator().manual_seed(seed)
+    return [{"observation.state": torch.randn(1, STATE_DIM, generator=g),
+             "observation.environment_state": torch.randn(1, ENV_DIM, generator=g)} for _ in range(n)]
+
+
+def time_select_action(policy, obs: list[dict]) -> list[float]:
+    times = []
+    with torch.inference_mode():
+        for o in obs:
+            t0 = time.perf_counter()
+            policy.select_action(o)
+            times.append(time.perf_counter() - t0)
+    return times
+
+
+# -- 1. icrt_histat select_action -------------------------------------------------------------------
+def icrt_policy(max_prompt: int, n_steps: int):
+    import lerobot_policy_icrt_histat  # noqa: F401  (registers icrt_histat)
+    from lerobot_histat.policies.icrt_histat import ICRTHistatConfig, ICRTHistatPolicy
+
+    inputs, outputs = features()
+    cfg = ICRTHistatConfig(device="cpu", max_prompt_steps=max_prompt,
+                           max_seq_len=2 * (max_prompt + n_steps + 8))
+    cfg.input_features, cfg.output_features = inputs, outputs
+    return ICRTHistatPolicy(cfg, dataset_stats=unit_stats()).eval()
+
+
+def bench_icrt_select(prompt_lens: tuple[int, ...], n_steps: int, repeats: int) -> dict:
+    policy = icrt_policy(max(prompt_lens), n_steps)
+    cfg = policy.config
+    res = {"config": {k: getattr(cfg, k) for k in ("d_model", "n_layers", "n_heads", "chunk_size",
+                                                  "n_action_steps", "temporal_ensemble_coeff", "max_seq_len")},
+           "tokenizer": cfg.tokenizer.type}
+    g = torch.Generator().manual_seed(0)
+    for m in prompt_lens:
+        prompt = {"states": torch.randn(m, STATE_DIM, generator=g), "env_states": torch.randn(m, ENV_DIM, generator=g),
+                  "actions": torch.randn(m, ACTION_DIM, generator=g).clamp(-2, 2)}
+        first, steps = [], []
+        for r in tqdm(range(repeats), desc=f"icrt select_action, prompt {m}", leave=False):
+            obs = observations(n_steps + 1, seed=r)
+            policy.set_prompt(**prompt)  # also reset()s
+            with torch.inference_mode():
+                t0 = time.perf_counter()
+                policy.select_action(obs[0])  # encodes the prompt into the KV cache
+                first.append(time.perf_counter() - t0)
+            steps += time_select_action(policy, obs[1:])
+        res[f"prompt_{m}"] = {"first_call_incl_prompt_encoding": summary_ms(first), "per_step": summary_ms(steps)}
+    return res
+
+
+# -- 2. ACT baseline ---------------------------------------------------------------------------------
+def bench_act(n_steps: int, repeats: int) -> dict:
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+
+    inputs, outputs = features()
+    cfg = ACTConfig(device="cpu")
+    cfg.input_features, cfg.output_features = inputs, outputs
+    policy = ACTPolicy(cfg).eval()
+    steps = []
+    for r in tqdm(range(repeats), desc="ACT select_action", leave=False):
+        policy.reset()
+        steps += time_select_action(policy, observations(n_steps, seed=r))
+    return {"config": {"dim_model": cfg.dim_model, "chunk_size": cfg.chunk_size, "n_action_steps": cfg.n_action_steps},
+            "per_step": summary_ms(steps)}
+
+
+# -- 3. training step per tokenizer ------------------------------------------------------------------
+def training_setup(tok: str, ds_root: Path, repo_id: str, batch_size: int):
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
+
+    import lerobot_policy_icrt_histat  # noqa: F401
+    from lerobot_histat.tokenizers import TokenizerConfig
+
+    meta = LeRobotDatasetMetadata(repo_id, root=ds_root)
+    cfg = make_policy_config("icrt_histat", device="cpu", tokenizer=TokenizerConfig.get_choice_class(tok)())
+    policy = make_policy(cfg, ds_meta=meta)
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
+    ds = LeRobotDataset(repo_id, root=ds_root, delta_timestamps=resolve_delta_timestamps(cfg, meta))
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=True,
+                                         generator=torch.Generator().manual_seed(0))
+    batch = pre(next(iter(loader)))
+    optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
+    policy.train()
+    return policy, optimizer, batch, cfg.get_optimizer_preset().grad_clip_norm
+
+
+def train_step(policy, optimizer, batch, clip: float) -> float:
+    t0 = time.perf_counter()
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(policy.parameters(), clip)
+    optimizer.step()
+    optimizer.zero_grad()
+    return time.perf_counter() - t0
+
+
+def bench_training(batch_size: int, rounds: int, steps_per_round: int, warmup: int) -> dict:
+    from lerobot_histat.datasets.synthetic import write_synthetic_dataset
+
+    repo_id = "local/bench_policy_latency"
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "ds"
+        write_synthetic_dataset(root, repo_id, n_tasks=4, episodes_per_task=4, episode_len=60,
+                                state_dim=STATE_DIM, action_dim=ACTION_DIM, camera=None, env_state_dim=ENV_DIM,
+                                fps=10, seed=0)
+        setups = {}
+        for tok in tqdm(TOKENIZERS, desc="building policies", leave=False):
+            setups[tok] = training_setup(tok, root, repo_id, batch_size)
+            for _ in range(warmup):
+                train_step(*setups[tok])
+        times: dict[str, list[float]] = {t: [] for t in TOKENIZERS}
+        for _ in tqdm(range(rounds), desc="training steps (round-robin)", leave=False):
+            for tok in TOKENIZERS:
+                times[tok] += [train_step(*setups[tok]) for _ in range(steps_per_round)]
+        prompt_steps = float(setups["histat"][0].forward(setups["histat"][2])[1].get("prompt_steps", float("nan")))
+    out = {"batch_size": batch_size, "prompt_steps": prompt_steps, "per_tokenizer": {}}
+    for tok in TOKENIZERS:
+        s = summary_ms(times[tok])
+        s["samples_per_s"] = batch_size / (s["median_ms"] / 1e3)
+        out["per_tokenizer"][tok] = s
+    return out
+
+
+# -- report ------------------------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions (about a minute)")
+    ap.add_argument("--steps", type=int, default=None, help="select_action steps timed per rollout")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch intra-op threads (default 1: batch-1 control is latency-bound, and 2 threads stall "
+                         "when other processes share the cores)")
+    ap.add_argument("--out", type=Path, default=RESULTS)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    import datasets as hf_datasets
+
+    hf_datasets.disable_progress_bars()  # the synthetic dataset writer's per-episode "Map" bars
+
+    n_steps = args.steps or (50 if args.quick else 100)
+    repeats = 2 if args.quick else 5
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    info = machine_info()
+    print(f"machine: {info['cpu']} | {info['cpu_count']} cores, torch threads {info['torch_threads']} | "
+          f"torch {info['torch']} | lerobot {info['lerobot']} | load avg {info['load_average_1_5_15min']}")
+
+    act = bench_act(n_steps, repeats)
+    icrt = bench_icrt_select((100, 400), n_steps, repeats)
+    train = bench_training(batch_size=8, rounds=2 if args.quick else 5, steps_per_round=2 if args.quick else 3,
+                           warmup=1 if args.quick else 2)
+
+    p100, p400 = icrt["prompt_100"]["per_step"], icrt["prompt_400"]["per_step"]
+    tok = train["per_tokenizer"]
+    ratio_400 = p400["median_ms"] / p100["median_ms"]
+    ratio_train = tok["histat"]["median_ms"] / tok["lipvq"]["median_ms"]
+    targets = {
+        "select_action_100_prompt_le_5ms": {"value_ms": p100["median_ms"], "target": 5.0,
+                                            "met": p100["median_ms"] <= 5.0},
+        "prompt_400_vs_100_le_1.5x": {"ratio": ratio_400, "target": 1.5, "met": ratio_400 <= 1.5},
+        "train_step_histat_vs_lipvq_le_1.05x": {"ratio": ratio_train, "target": 1.05, "met": ratio_train <= 1.05},
+    }
+
+    print("\nselect_action per step (ms)            median     p90    mean  vs ACT mean")
+    act_mean = act["per_step"]["mean_ms"]
+    print(f"  ACT (default, action queue)         {act['per_step']['median_ms']:7.3f} {act['per_step']['p90_ms']:7.3f} "
+          f"{act_mean:7.3f}     1.00x")
+    for m in (100, 400):
+        s = icrt[f"prompt_{m}"]["per_step"]
+        f = icrt[f"prompt_{m}"]["first_call_incl_prompt_encoding"]
+        print(f"  icrt_histat, {m:3d}-step prompt       {s['median_ms']:7.3f} {s['p90_ms']:7.3f} {s['mean_ms']:7.3f} "
+              f"  {s['mean_ms'] / act_mean:7.2f}x   (first call incl. prompt encoding {f['median_ms']:.1f} ms)")
+    print(f"\ntraining step, batch {train['batch_size']}, prompt {train['prompt_steps']:.0f} steps (ms)"
+          "   median    p90   samples/s  vs lipvq")
+    for t in TOKENIZERS:
+        s = tok[t]
+        print(f"  {t:8s}                         {s['median_ms']:8.1f} {s['p90_ms']:7.1f} {s['samples_per_s']:9.1f}"
+              f"   {s['median_ms'] / tok['lipvq']['median_ms']:6.3f}x")
+    print("\ntargets:")
+    for name, t in targets.items():
+        val = t.get("value_ms", t.get("ratio"))
+        print(f"  {name:40s} {val:8.3f} (target {t['target']})  {'MET' if t['met'] else 'NOT MET'}")
+
+    result = {"machine": info, "command": " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]),
+              "quick": args.quick, "select_action_steps": n_steps, "repeats": repeats,
+              "load_average_at_end": list(os.getloadavg()),
+              "act_baseline": act, "icrt_histat_select_action": icrt, "training_step": train, "targets": targets}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2, default=float))
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
