@@ -1,10 +1,14 @@
-"""The ManiSkill3 LeRobot env type: config validation, LeRobot's make_env, observation contract."""
+"""The ManiSkill3 LeRobot env type: config validation, LeRobot's make_env, observation contract, and (slow)
+expert demos -> ``lerobot-train`` ACT (2 steps) -> ``lerobot-eval --env.type=maniskill`` end to end."""
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -157,3 +161,76 @@ def test_cheap_import_and_missing_vulkan_device_says_what_to_install(tmp_path):
     assert proc.returncode != 0
     assert "simulator imported" not in proc.stderr, proc.stderr[-2000:]
     assert "mesa-vulkan-drivers" in proc.stderr and "setup_system.sh" in proc.stderr, proc.stderr[-2000:]
+
+
+# -- LeRobot CLIs end to end (slow) -------------------------------------------------------------------------
+BIN = Path(sys.executable).parent
+
+
+def _record(root: Path, n_episodes: int = 2) -> None:
+    """Expert episodes of PickCube written straight with LeRobotDataset.create (state observations)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_histat.experts.base import make_expert
+
+    cfg = ManiSkillEnvConfig(task="PickCube-v1")
+    env = cfg.make_single_env(render_mode=None)
+    expert = make_expert("maniskill", cfg.task)
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (16,), "names": env.agent_pos_names},
+        "observation.environment_state": {
+            "dtype": "float32", "shape": (cfg.env_state_dim,), "names": env.environment_state_names,
+        },
+        "action": {"dtype": "float32", "shape": (7,), "names": env.action_names},
+    }
+    ds = LeRobotDataset.create(repo_id="local/ms_pick", root=root, fps=cfg.fps, features=features,
+                               use_videos=False)
+    for seed in range(n_episodes):
+        obs, _ = env.reset(seed=seed)
+        expert.reset(env, np.random.default_rng(seed))
+        for _ in range(cfg.episode_length):
+            action = expert.act(env)
+            ds.add_frame({"observation.state": obs["agent_pos"],
+                          "observation.environment_state": obs["environment_state"],
+                          "action": action, "task": env.task_description})
+            obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+        ds.save_episode()
+    ds.finalize()
+    env.close()
+
+
+def _run(cmd: list[str], cwd: Path) -> str:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=900)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{out[-4000:]}"
+    return out
+
+
+@pytest.mark.slow
+def test_lerobot_eval_runs_act_checkpoint_on_maniskill(tmp_path):
+    data = tmp_path / "data"
+    _record(data)
+    train_dir = tmp_path / "train"
+    _run([str(BIN / "lerobot-train"), "--dataset.repo_id=local/ms_pick", f"--dataset.root={data}",
+          "--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
+          "--policy.chunk_size=10", "--policy.n_action_steps=10", "--policy.dim_model=64",
+          "--policy.dim_feedforward=128", "--policy.n_encoder_layers=1", "--steps=2", "--batch_size=2",
+          "--save_freq=2", "--num_workers=0", f"--output_dir={train_dir}"], cwd=tmp_path)
+    ckpt = train_dir / "checkpoints" / "last" / "pretrained_model"
+    assert (ckpt / "config.json").exists()
+
+    eval_dir = tmp_path / "eval"
+    out = _run([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu",
+                "--env.type=maniskill", "--env.task=PickCube-v1", "--env.episode_length=30",
+                "--eval.n_episodes=2", "--eval.batch_size=2", "--eval.use_async_envs=true",
+                f"--output_dir={eval_dir}"], cwd=tmp_path)
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    overall = info["overall"]
+    assert overall["n_episodes"] == 2, out[-2000:]
+    assert 0.0 <= overall["pc_success"] <= 100.0
+    videos = list(eval_dir.rglob("*.mp4"))
+    assert videos, f"lerobot-eval wrote no video; files: {[str(p) for p in eval_dir.rglob('*')]}"
+    shutil.rmtree(tmp_path, ignore_errors=True)
