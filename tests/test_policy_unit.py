@@ -91,6 +91,9 @@ def test_prompt_and_action_positions_get_no_loss(state_ds):
 
 
 def test_optim_groups_and_bc_baseline(state_ds):
+    # VQ tokenizers are trained by their own losses (detached tokens); mlp/bin/fast only by the policy loss.
+    assert _cfg("histat").detach_action_tokens and _cfg("lipvq").detach_action_tokens
+    assert not _cfg("mlp").detach_action_tokens and not _cfg("fast").detach_action_tokens
     cfg = _cfg(use_prompt=False)
     policy, pre, _ = _policy(state_ds, cfg)
     groups = policy.get_optim_params()
@@ -305,3 +308,12 @@ def test_observation_encoder_depth_rgbd_and_local_backbone_weights(tmp_path):
     obs["observation.images.depth"] = torch.rand(2, 5, 3, 16, 16)
     with pytest.raises(ObservationShapeError, match="depth"):
         enc(obs, lead=2)
+
+
+def test_mlp_tokenizer_is_trained_through_the_policy_loss(state_ds):
+    cfg = _cfg("mlp", use_prompt=False)
+    policy, pre, _ = _policy(state_ds, cfg)
+    loss, _ = policy.forward(_batch(state_ds, cfg, pre))
+    loss.backward()
+    # The MLP tokenizer's own loss reads detached embeddings: only the policy loss can reach the encoder.
+    assert policy.tokenizer.encoder[0].weight.grad.abs().sum() > 0

@@ -20,6 +20,8 @@ logger = logging.getLogger(__name__)
 OBS_STATE = "observation.state"
 OBS_ENV_STATE = "observation.environment_state"
 ACTION = "action"
+# Tokenizers whose embeddings only the policy loss trains (their own loss trains at most a decoder).
+POLICY_TRAINED_TOKENIZERS = ("mlp", "bin", "fast")
 
 
 def _default_tokenizer() -> TokenizerConfig:
@@ -66,8 +68,9 @@ class ICRTHistatConfig(PreTrainedConfig):
         tokenizer: action tokenizer config (``--policy.tokenizer.type=histat|lipvq|vq|lfq|fast|bin|mlp``);
             ``tokenizer.action_dim`` is set from the dataset's action feature.
         detach_action_tokens: stop gradients from the policy loss into the tokenizer (LipVQ-VAE / the
-            paper's code: the tokenizer is trained by its own losses only). The ``mlp`` tokenizer (ICRT's
-            action encoder) has no loss that trains its encoder, so for it this is forced to False.
+            paper's code: the tokenizer is trained by its own losses only). Applies to the VQ family
+            (histat, lipvq, vq, lfq). ``mlp`` (ICRT's action encoder), ``bin`` and ``fast`` have no loss that
+            trains their embeddings (the policy loss does), so for them it is forced to False.
         tokenizer_lr, tokenizer_weight_decay: the tokenizer's own AdamW param group (LipVQ-VAE: 1e-3/1e-4).
         use_prompt: False gives the BC-Transformer baseline (no prompt, same code path).
         max_prompt_steps, prompt_subsample: cap on prompt length; longer prompts are subsampled uniformly
@@ -180,9 +183,10 @@ class ICRTHistatConfig(PreTrainedConfig):
                 f"a training sequence has up to 2 * (max_prompt_steps + n_query_steps) = {need} tokens but "
                 f"max_seq_len={self.max_seq_len}; raise --policy.max_seq_len or lower --policy.max_prompt_steps"
             )
-        if self.tokenizer.type == "mlp" and self.detach_action_tokens:
-            # ICRT's MLP action encoder is trained by the policy loss only; detaching would freeze it at init.
-            logger.info("tokenizer 'mlp' has no loss training its encoder: detach_action_tokens set to False")
+        if self.tokenizer.type in POLICY_TRAINED_TOKENIZERS and self.detach_action_tokens:
+            # Their embeddings are learned by the policy loss only; detaching would freeze them at init.
+            logger.info("tokenizer %r has no loss that trains its embeddings: detach_action_tokens set to False",
+                        self.tokenizer.type)
             self.detach_action_tokens = False
 
     # -- LeRobot hooks ------------------------------------------------------------------------------
