@@ -10,7 +10,13 @@ import pytest
 
 from lerobot_histat.envs.maniskill import ManiSkillEnvConfig
 from lerobot_histat.experts.base import make_expert
-from lerobot_histat.experts.evaluate import evaluate_expert, merge_result, run_expert_episode, wilson_interval
+from lerobot_histat.experts.evaluate import (
+    evaluate_expert,
+    merge_result,
+    result_key,
+    run_expert_episode,
+    wilson_interval,
+)
 
 pytest.importorskip("mani_skill")
 
@@ -95,6 +101,7 @@ def test_evaluate_expert_and_merge_keep_other_tasks(tmp_path):
     cfg = ManiSkillEnvConfig(task="PushCube-v1")
     result = evaluate_expert(cfg, num_seeds=2, seed_offset=7)
     assert result["num_seeds"] == 2 and result["seeds"] == [7, 8]
+    assert result["robot"] is None and result_key(result) == "PushCube-v1"
     assert result["successes"] == 2 and result["success_rate"] == 1.0
     assert 0 < result["mean_episode_length"] < cfg.episode_length
     lo, hi = result["wilson_95"]
@@ -119,3 +126,10 @@ def test_merge_result_never_overwrites_foreign_or_broken_files(tmp_path):
     foreign.write_text(json.dumps({"env_type": "robosuite", "tasks": {}}))
     with pytest.raises(ValueError, match="robosuite"):
         merge_result(foreign, "maniskill", result, {})
+
+
+def test_result_key_keeps_robots_apart(tmp_path):
+    out = tmp_path / "expert_success_robosuite.json"
+    for robot in ("Panda", "UR5e"):
+        merge_result(out, "robosuite", {"task": "Lift", "robot": robot, "success_rate": 1.0}, {})
+    assert set(json.loads(out.read_text())["tasks"]) == {"Lift/Panda", "Lift/UR5e"}

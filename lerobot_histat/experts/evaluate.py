@@ -91,6 +91,8 @@ def evaluate_expert(env_cfg, num_seeds: int = 100, seed_offset: int = 0) -> dict
     ok_lengths = [length for length, ok in zip(lengths, successes, strict=True) if ok]
     return {
         "task": env_cfg.task,
+        # robosuite runs one task on several robots: keep them apart in the JSON
+        "robot": getattr(env_cfg, "robot", None),
         "num_seeds": n,
         "seeds": [seed_offset, seed_offset + n - 1],
         "successes": k,
@@ -106,8 +108,14 @@ def evaluate_expert(env_cfg, num_seeds: int = 100, seed_offset: int = 0) -> dict
     }
 
 
+def result_key(result: dict[str, Any]) -> str:
+    """``task``, or ``task/robot`` when the env type has a robot choice."""
+    return f"{result['task']}/{result['robot']}" if result.get("robot") else str(result["task"])
+
+
 def merge_result(path: Path, env_type: str, result: dict[str, Any], extra: dict[str, Any]) -> dict:
-    """Add ``result`` under ``tasks[<task>]`` of the JSON at ``path``, keeping other tasks. Atomic write."""
+    """Add ``result`` under ``tasks[result_key(result)]`` of the JSON at ``path``, keeping the other entries.
+    Atomic write; a file that is not ours is never overwritten."""
     data: dict[str, Any] = {"env_type": env_type, "tasks": {}}
     if path.exists():
         try:
@@ -122,7 +130,7 @@ def merge_result(path: Path, env_type: str, result: dict[str, Any], extra: dict[
                 f"{path} holds results for env type {data.get('env_type')!r}, not {env_type!r}; "
                 "pass --output=OTHER.json (not overwriting it)"
             )
-    data["tasks"][result["task"]] = {**result, **extra}
+    data["tasks"][result_key(result)] = {**result, **extra}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(data, indent=2) + "\n")
@@ -141,11 +149,11 @@ def _machine() -> str:
 
 
 def print_table(data: dict) -> None:
-    print(f"\n{'task':<16} {'success':>9} {'rate':>6} {'wilson 95%':>15} {'mean len':>9} {'time s':>7}")
+    print(f"\n{'task':<22} {'success':>9} {'rate':>6} {'wilson 95%':>15} {'mean len':>9} {'time s':>7}")
     for task, r in sorted(data["tasks"].items()):
         lo, hi = r["wilson_95"]
         print(
-            f"{task:<16} {r['successes']:>4}/{r['num_seeds']:<4} {r['success_rate']:>6.2f} "
+            f"{task:<22} {r['successes']:>4}/{r['num_seeds']:<4} {r['success_rate']:>6.2f} "
             f"{f'[{lo:.2f}, {hi:.2f}]':>15} {r['mean_episode_length']:>9.1f} {r['wall_time_s']:>7.1f}"
         )
 
