@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -239,7 +241,7 @@ def test_save_load_roundtrip_keeps_stats_fit_and_prompt_source(state_ds, tmp_pat
     policy.save_pretrained(tmp_path / "ckpt")
     loaded = ICRTHistatPolicy.from_pretrained(tmp_path / "ckpt")
     assert loaded.config.prompt_dataset_repo_id == state_ds.repo_id
-    assert loaded.config.prompt_dataset_root == str(state_ds.root)
+    assert loaded.config.prompt_dataset_root == str(Path(state_ds.root).resolve())
     assert loaded.tokenizer.is_fitted
     frames = LeRobotDataset(state_ds.repo_id, root=state_ds.root)
     acts = []

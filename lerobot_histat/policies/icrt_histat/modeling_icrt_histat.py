@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 from collections import deque
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -117,7 +118,7 @@ class ICRTHistatPolicy(PreTrainedPolicy):
             if config.prompt_dataset_repo_id is None:
                 # Remembered in the saved config: lerobot-eval finds its prompts with no extra flags.
                 config.prompt_dataset_repo_id = dataset_meta.repo_id
-                config.prompt_dataset_root = str(dataset_meta.root)
+                config.prompt_dataset_root = str(Path(dataset_meta.root).resolve())
             self._train_meta = dataset_meta
             if self.tokenizer.requires_fit and not self.tokenizer.is_fitted:
                 self._fit_tokenizer()
