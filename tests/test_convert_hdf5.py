@@ -191,3 +191,18 @@ def test_existing_root_is_never_overwritten(tmp_path, monkeypatch, capsys):
     assert "already exists and is not empty" in str(err.value)
     after = hashlib.sha256(b"".join(p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file())).hexdigest()
     assert after == digest
+
+
+def test_bad_values_found_while_writing_leave_no_half_dataset(tmp_path):
+    src = tmp_path / "float_images.hdf5"
+    write_robomimic(src, n_demos=2, cams=("agentview",), depth=False)
+    with h5py.File(src, "r+") as f:  # demo_1's frames are float 0..255: detectable only when read
+        g = f["data/demo_1/obs"]
+        img = g["agentview_image"][()].astype(np.float32)
+        del g["agentview_image"]
+        g.create_dataset("agentview_image", data=img)
+    root = tmp_path / "out"
+    root.mkdir()
+    with pytest.raises(conv.HDF5FormatError, match="expected uint8, or float in"):
+        conv.convert(conv.ConvertConfig(inputs=[str(src)], root=str(root), use_videos=False))
+    assert root.is_dir() and not any(root.iterdir()), "the empty folder is left as it was"

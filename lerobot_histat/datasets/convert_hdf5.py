@@ -331,8 +331,8 @@ def convert(cfg: ConvertConfig) -> Path:
         raise HDF5FormatError(f"the inputs have different control_freq {[p.fps for p in plans]}; set --fps explicitly")
     features = features_for(plans, cfg.use_videos, cfg)
 
-    created = not root.exists()
-    if root.exists():
+    was_empty_dir = root.exists()
+    if was_empty_dir:
         root.rmdir()  # empty; LeRobot creates the folder itself
     ds = LeRobotDataset.create(cfg.repo_id, fps=fps, features=features, root=root, robot_type=robot_type,
                                use_videos=cfg.use_videos, rgb_encoder=RGBEncoderConfig(vcodec=cfg.vcodec))
@@ -349,8 +349,10 @@ def convert(cfg: ConvertConfig) -> Path:
         ds.finalize()
     except BaseException:
         ds.finalize()
-        if created:  # a folder this run made and did not finish: remove it rather than leave half a dataset
-            shutil.rmtree(root, ignore_errors=True)
+        # the folder held nothing before this run: remove the half-written dataset rather than leave it
+        shutil.rmtree(root, ignore_errors=True)
+        if was_empty_dir:
+            root.mkdir()
         raise
     (root / SIDECAR).write_text(json.dumps({"version": 1, "episodes": sources}, indent=1))
     logger.info("wrote %d episodes (%d tasks) to %s", len(sources), len(ds.meta.tasks), root)

@@ -616,8 +616,6 @@ def record_dataset(cfg: RecordConfig, expert_factory: Callable | None = None) ->
     tasks = cfg.tasks
     env_cfgs = [cfg.env if t == cfg.env.task else task_env_config(cfg.env, t) for t in tasks]
     state = inspect_root(root)  # refuses non-dataset folders before any env is built
-    if state == "dataset":
-        recover_interrupted(root)
 
     recorders: list[TaskRecorder] = []
     try:
@@ -634,6 +632,7 @@ def record_dataset(cfg: RecordConfig, expert_factory: Callable | None = None) ->
                 )
         if state == "dataset":
             check_compatible(root, first.features, first.fps, first.robot_type)
+            recover_interrupted(root)  # only once we know the dataset is ours to append to
         handle = DatasetHandle(cfg, first.features, first.fps, first.robot_type)
         reports = []
         try:
