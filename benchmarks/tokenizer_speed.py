@@ -77,7 +77,9 @@ def paired(fn_a: Callable[[], object], fn_b: Callable[[], object], warmup: int, 
     ratios = [a / b for a, b in zip(ta, tb)]
     q = statistics.quantiles(ratios, n=4) if len(ratios) >= 2 else [ratios[0]] * 3
     return {"ratio_median": statistics.median(ratios), "ratio_q1": q[0], "ratio_q3": q[2],
-            "a_median_s": statistics.median(ta), "b_median_s": statistics.median(tb), "repeats": repeats}
+            "a_median_s": statistics.median(ta), "b_median_s": statistics.median(tb),
+            # Best-of timings: the least-disturbed run of each side (timeit's advice for shared machines).
+            "a_min_s": min(ta), "b_min_s": min(tb), "ratio_of_mins": min(ta) / min(tb), "repeats": repeats}
 
 
 def gemm_fn(m: int, k: int, n: int, inner: int = 1) -> tuple[Callable[[], None], int]:
@@ -91,6 +93,20 @@ def gemm_fn(m: int, k: int, n: int, inner: int = 1) -> tuple[Callable[[], None],
             torch.mm(a, b, out=out)
 
     return run, 2 * m * k * n * inner
+
+
+def gemm_chain_fn(rows: int, shapes: list[tuple[int, int]]) -> tuple[Callable[[], None], int]:
+    """The bare matrix products of a layer stack, ``(rows x k) @ (k x n)`` for each ``(k, n)``, and their
+    FLOPs: what a tokenizer's encode would cost if it were nothing but its GEMMs at its own shapes."""
+    g = torch.Generator().manual_seed(0)
+    ops = [(torch.randn(rows, k, generator=g), torch.randn(k, n, generator=g), torch.empty(rows, n))
+           for k, n in shapes]
+
+    def run():
+        for a, b, out in ops:
+            torch.mm(a, b, out=out)
+
+    return run, sum(2 * rows * k * n for k, n in shapes)
 
 
 def gemm_rate(m: int, k: int, n: int, warmup: int, repeats: int) -> dict[str, float]:
@@ -231,6 +247,7 @@ def print_table(rows: list[dict], peak: float, small: float) -> None:
 
 def run_once(args: argparse.Namespace, threads: int, warmup: int, repeats: int) -> dict[str, object]:
     """All measurements with ``threads`` torch threads: GEMM rates, every tokenizer, both targets."""
+    pair_repeats = args.pair_repeats if args.pair_repeats is not None else 3 * repeats
     b, s, d = args.batch, args.seq_len, args.action_dim
     acts = smooth_actions(b, s, d, seed=0)
     ts = torch.linspace(0, 1, s).expand(b, s).contiguous()
@@ -295,11 +312,30 @@ def run_once(args: argparse.Namespace, threads: int, warmup: int, repeats: int) 
             with torch.no_grad():
                 h.encode(acts, ts)
 
-        pr = paired(h_encode, gemm, warmup, repeats)
+        pr = paired(h_encode, gemm, warmup, pair_repeats)
         # rate(encode) / rate(gemm) = (F_enc / t_enc) / (F_gemm / t_gemm) = (F_enc / F_gemm) / (t_enc / t_gemm)
         frac = by["histat"]["flops_per_action_encode"] * b * s / gemm_flops / pr["ratio_median"]
-        targets["histat_encode_vs_matmul"].update(paired_fraction_of_small_gemm=frac, paired=pr,
-                                                   met_paired=frac >= ENCODE_TARGET)
+        scale = by["histat"]["flops_per_action_encode"] * b * s / gemm_flops
+        targets["histat_encode_vs_matmul"].update(
+            paired_fraction_of_small_gemm=frac, paired=pr, met_paired=frac >= ENCODE_TARGET,
+            paired_fraction_iqr=[scale / pr["ratio_q3"], scale / pr["ratio_q1"]],
+            best_of_fraction_of_small_gemm=scale / pr["ratio_of_mins"],
+            met_best_of=scale / pr["ratio_of_mins"] >= ENCODE_TARGET)
+        # The same encode against the bare GEMMs at HiST-AT's own encode shapes (encoder, f_psi, level-1
+        # search): the rate its layer shapes allow, with all non-GEMM work removed.
+        hc = h.config
+        dims = [d, *getattr(hc, "encoder_dims", [64, 128]), getattr(hc, "latent_dim", 208)]
+        shapes = [*zip(dims[:-1], dims[1:]), (dims[-1], getattr(hc, "n_sub_codes", 64))]
+        chain, chain_flops = gemm_chain_fn(b * s, shapes)
+        pr_own = paired(h_encode, chain, warmup, pair_repeats)
+        own_scale = by["histat"]["flops_per_action_encode"] * b * s / chain_flops
+        targets["histat_encode_vs_matmul"].update(
+            own_shapes=[f"({b * s}x{k})@({k}x{n})" for k, n in shapes],
+            own_shapes_gflops_best=chain_flops / pr_own["b_min_s"] / 1e9,
+            small_gemm_gflops_best=gemm_flops / pr["b_min_s"] / 1e9,
+            histat_encode_gflops_best=by["histat"]["flops_per_action_encode"] * b * s / pr["a_min_s"] / 1e9,
+            best_of_fraction_of_own_shapes=own_scale / pr_own["ratio_of_mins"],
+            paired_fraction_of_own_shapes=own_scale / pr_own["ratio_median"], paired_own=pr_own)
     if "histat" in toks and "lipvq" in toks:
         steps = {}
         for name in ("histat", "lipvq"):
@@ -312,11 +348,14 @@ def run_once(args: argparse.Namespace, threads: int, warmup: int, repeats: int) 
                 opt.step()
 
             steps[name] = step
-        pr = paired(steps["histat"], steps["lipvq"], warmup, repeats)
+        pr = paired(steps["histat"], steps["lipvq"], warmup, pair_repeats)
         t = targets["histat_train_vs_lipvq"]
         norm = pr["ratio_median"] / t["flop_ratio"]
         t.update(paired_time_ratio=pr["ratio_median"], paired_normalised_ratio=norm, paired=pr,
-                 met_paired=norm <= TRAIN_TARGET)
+                 met_paired=norm <= TRAIN_TARGET,
+                 paired_normalised_iqr=[pr["ratio_q1"] / t["flop_ratio"], pr["ratio_q3"] / t["flop_ratio"]],
+                 best_of_normalised_ratio=pr["ratio_of_mins"] / t["flop_ratio"],
+                 met_best_of=pr["ratio_of_mins"] / t["flop_ratio"] <= TRAIN_TARGET)
 
     print()
     for key, t in targets.items():
@@ -324,13 +363,22 @@ def run_once(args: argparse.Namespace, threads: int, warmup: int, repeats: int) 
             print(f"HiST-AT encode: {t['fraction_of_small_gemm']:.1%} of the small-layer GEMM rate "
                   f"({'met' if t['met_vs_small_gemm'] else 'NOT met'}), {t['fraction_of_2048_gemm']:.1%} of the "
                   f"2048^3 GEMM rate ({'met' if t['met_vs_2048_gemm'] else 'NOT met'}); paired with the small "
-                  f"GEMM: {t['paired_fraction_of_small_gemm']:.1%} "
-                  f"({'met' if t['met_paired'] else 'NOT met'}); target {t['target']}")
+                  f"GEMM: {t['paired_fraction_of_small_gemm']:.1%} (IQR {t['paired_fraction_iqr'][0]:.1%}-"
+                  f"{t['paired_fraction_iqr'][1]:.1%}) ({'met' if t['met_paired'] else 'NOT met'}); best-of: "
+                  f"{t['best_of_fraction_of_small_gemm']:.1%} ({'met' if t['met_best_of'] else 'NOT met'}); "
+                  f"target {t['target']}")
+            print(f"  best-of rates: HiST-AT encode {t['histat_encode_gflops_best']:.1f} GFLOP/s, small GEMM "
+                  f"{t['small_gemm_gflops_best']:.1f}, bare GEMMs at HiST-AT's own shapes "
+                  f"{t['own_shapes_gflops_best']:.1f} -> encode reaches {t['best_of_fraction_of_own_shapes']:.1%} "
+                  f"of its own shapes' GEMM rate (paired median {t['paired_fraction_of_own_shapes']:.1%})")
         else:
             print(f"HiST-AT / LipVQ training step: time ratio {t['time_ratio']:.2f}, FLOP ratio {t['flop_ratio']:.2f}, "
                   f"normalised {t['normalised_ratio']:.2f} ({'met' if t['met'] else 'NOT met'}); paired: time "
-                  f"ratio {t['paired_time_ratio']:.2f}, normalised {t['paired_normalised_ratio']:.2f} "
-                  f"({'met' if t['met_paired'] else 'NOT met'}); target {t['target']}")
+                  f"ratio {t['paired_time_ratio']:.2f}, normalised {t['paired_normalised_ratio']:.2f} (IQR "
+                  f"{t['paired_normalised_iqr'][0]:.2f}-{t['paired_normalised_iqr'][1]:.2f}) "
+                  f"({'met' if t['met_paired'] else 'NOT met'}); best-of: normalised "
+                  f"{t['best_of_normalised_ratio']:.2f} ({'met' if t['met_best_of'] else 'NOT met'}); "
+                  f"target {t['target']}")
     if "fast" in by:
         f = by["fast"]
         print(f"FAST: BPE encode {f['fast_bpe']['median_s'] * 1e3:.1f} ms of {f['encode']['median_s'] * 1e3:.1f} ms "
@@ -368,6 +416,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--action-dim", type=int, default=7)
     ap.add_argument("--warmup", type=int, default=None)
     ap.add_argument("--repeats", type=int, default=None)
+    ap.add_argument("--pair-repeats", type=int, default=None,
+                    help="pairs for the two paired target measurements (default 3 x repeats)")
     ap.add_argument("--tokenizers", nargs="*", default=ORDER, help=f"subset of {ORDER}")
     ap.add_argument("--threads", type=int, nargs="+", default=[os.cpu_count() or 1],
                     help="torch thread counts, one full run each (default: all cores, os.cpu_count()); "
@@ -396,6 +446,7 @@ def main(argv: list[str] | None = None) -> int:
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "machine": machine,
         "settings": {"batch": b, "seq_len": s, "action_dim": d, "warmup": warmup, "repeats": repeats,
+                     "pair_repeats": args.pair_repeats if args.pair_repeats is not None else 3 * repeats,
                      "quick": args.quick, "dtype": "float32", "device": "cpu",
                      "optimizer": "AdamW(lr=1e-3, weight_decay=1e-4)"},
         # The first thread count (default: all cores) is the headline run; all runs are in "runs".
@@ -410,7 +461,8 @@ def main(argv: list[str] | None = None) -> int:
             "fractions: achieved GFLOP/s = flops_per_action x actions/s, divided by the GEMM rate "
             "measured in this run (gemm_2048 = peak, gemm_small = (B*S x 208) @ (208 x 208)).",
             "paired_* values time the two sides back to back, alternating, and take the median of the "
-            "per-pair ratios: on a shared machine they are steadier than ratios of separately taken medians.",
+            "per-pair ratios: on a shared machine they are steadier than ratios of separately taken medians. "
+            "best_of_* use the fastest timing of each side in those pairs (the least-disturbed run).",
         ],
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
