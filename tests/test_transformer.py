@@ -1,5 +1,7 @@
 """LLaMA-style decoder: KV-cache decoding, causality, padding invariance, length limit."""
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -65,6 +67,8 @@ def test_config_errors_and_paper_scale_reachable():
         DecoderConfig(d_model=30, n_heads=4)
     cfg = DecoderConfig(d_model=768, n_layers=12, n_heads=12)
     assert cfg.ffn_hidden == 2048
-    m = CausalDecoder(cfg)
-    n = sum(p.numel() for p in m.parameters())
-    assert 80e6 < n < 90e6  # 12 * (4*768^2 + 3*768*2048) + norms
+    # Build one block of the paper-scale width (12 of them would only cost test time).
+    m = CausalDecoder(dataclasses.replace(cfg, n_layers=1))
+    per_block = sum(p.numel() for p in m.blocks[0].parameters())
+    assert per_block == 4 * 768**2 + 3 * 768 * 2048 + 2 * 768
+    assert m.blocks[0].attn.n_heads == 12 and m.rope_cos.shape == (cfg.max_seq_len, 32)
