@@ -76,10 +76,26 @@ def machine_info() -> dict:
     }
 
 
-def summary_ms(times_s: list[float]) -> dict:
-    a = np.asarray(times_s) * 1e3
-    return {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)), "mean_ms": float(a.mean()),
-            "n": int(a.size)}
+def clock() -> tuple[float, float]:
+    """(wall, CPU) seconds. CPU time (this process, all threads) is what the work itself cost; on a
+    machine shared with other jobs the wall time also counts the time the scheduler gave them."""
+    return time.perf_counter(), time.process_time()
+
+
+def since(t0: tuple[float, float]) -> tuple[float, float]:
+    w, c = clock()
+    return w - t0[0], c - t0[1]
+
+
+def summary_ms(times: list[tuple[float, float]]) -> dict:
+    """median/p90/mean of wall time, and the same of CPU time (``cpu_*``), in ms."""
+    a = np.asarray(times, dtype=np.float64).reshape(-1, 2) * 1e3
+    out = {}
+    for prefix, col in (("", a[:, 0]), ("cpu_", a[:, 1])):
+        out |= {f"{prefix}median_ms": float(np.median(col)), f"{prefix}p90_ms": float(np.percentile(col, 90)),
+                f"{prefix}mean_ms": float(col.mean())}
+    out["n"] = int(a.shape[0])
+    return out
 
 
 def features():
@@ -109,13 +125,13 @@ def observations(n: int, seed: int) -> list[dict]:
              "observation.environment_state": torch.randn(1, ENV_DIM, generator=g)} for _ in range(n)]
 
 
-def time_select_action(policy, obs: list[dict]) -> list[float]:
+def time_select_action(policy, obs: list[dict]) -> list[tuple[float, float]]:
     times = []
     with torch.inference_mode():
         for o in obs:
-            t0 = time.perf_counter()
+            t0 = clock()
             policy.select_action(o)
-            times.append(time.perf_counter() - t0)
+            times.append(since(t0))
     return times
 
 
@@ -146,9 +162,9 @@ def bench_icrt_select(prompt_lens: tuple[int, ...], n_steps: int, repeats: int) 
             obs = observations(n_steps + 1, seed=r)
             policy.set_prompt(**prompt)  # also reset()s
             with torch.inference_mode():
-                t0 = time.perf_counter()
+                t0 = clock()
                 policy.select_action(obs[0])  # encodes the prompt into the KV cache
-                first.append(time.perf_counter() - t0)
+                first.append(since(t0))
             steps += time_select_action(policy, obs[1:])
         res[f"prompt_{m}"] = {"first_call_incl_prompt_encoding": summary_ms(first), "per_step": summary_ms(steps)}
     return res
@@ -193,14 +209,14 @@ def training_setup(tok: str, ds_root: Path, repo_id: str, batch_size: int):
     return policy, optimizer, batch, cfg.get_optimizer_preset().grad_clip_norm
 
 
-def train_step(policy, optimizer, batch, clip: float) -> float:
-    t0 = time.perf_counter()
+def train_step(policy, optimizer, batch, clip: float) -> tuple[float, float]:
+    t0 = clock()
     loss, _ = policy.forward(batch)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(policy.parameters(), clip)
     optimizer.step()
     optimizer.zero_grad()
-    return time.perf_counter() - t0
+    return since(t0)
 
 
 def bench_training(batch_size: int, rounds: int, steps_per_round: int, warmup: int) -> dict:
@@ -217,7 +233,7 @@ def bench_training(batch_size: int, rounds: int, steps_per_round: int, warmup: i
             setups[tok] = training_setup(tok, root, repo_id, batch_size)
             for _ in range(warmup):
                 train_step(*setups[tok])
-        times: dict[str, list[float]] = {t: [] for t in TOKENIZERS}
+        times: dict[str, list[tuple[float, float]]] = {t: [] for t in TOKENIZERS}
         for _ in tqdm(range(rounds), desc="training steps (round-robin)", leave=False):
             for tok in TOKENIZERS:
                 times[tok] += [train_step(*setups[tok]) for _ in range(steps_per_round)]
@@ -231,6 +247,47 @@ def bench_training(batch_size: int, rounds: int, steps_per_round: int, warmup: i
 
 
 # -- report ------------------------------------------------------------------------------------------
+def evaluate_targets(act: dict, icrt: dict, train: dict) -> dict:
+    """The three targets, on wall time (``met``) and on CPU time (``met_cpu``, robust to other jobs)."""
+    p100, p400 = icrt["prompt_100"]["per_step"], icrt["prompt_400"]["per_step"]
+    tok = train["per_tokenizer"]
+    out = {"select_action_100_prompt_le_5ms": {"target": 5.0}, "prompt_400_vs_100_le_1.5x": {"target": 1.5},
+           "train_step_histat_vs_lipvq_le_1.05x": {"target": 1.05}}
+    for prefix, suffix in (("", ""), ("cpu_", "_cpu")):
+        m = f"{prefix}median_ms"
+        r400 = p400[m] / p100[m]
+        rtrain = tok["histat"][m] / tok["lipvq"][m]
+        out["select_action_100_prompt_le_5ms"].update({f"value_ms{suffix}": p100[m], f"met{suffix}": p100[m] <= 5.0})
+        out["prompt_400_vs_100_le_1.5x"].update({f"ratio{suffix}": r400, f"met{suffix}": r400 <= 1.5})
+        out["train_step_histat_vs_lipvq_le_1.05x"].update({f"ratio{suffix}": rtrain, f"met{suffix}": rtrain <= 1.05})
+    return out
+
+
+def print_report(act: dict, icrt: dict, train: dict, targets: dict) -> None:
+    a = act["per_step"]
+    print("\nselect_action per step (ms)          wall: median    p90   mean | CPU: median    p90   mean | mean vs ACT")
+    print(f"  ACT (default, action queue)          {a['median_ms']:8.3f} {a['p90_ms']:6.2f} {a['mean_ms']:6.2f} |"
+          f"  {a['cpu_median_ms']:8.3f} {a['cpu_p90_ms']:6.2f} {a['cpu_mean_ms']:6.2f} |   1.00x")
+    for m in (100, 400):
+        s, f = icrt[f"prompt_{m}"]["per_step"], icrt[f"prompt_{m}"]["first_call_incl_prompt_encoding"]
+        print(f"  icrt_histat, {m:3d}-step prompt         {s['median_ms']:8.3f} {s['p90_ms']:6.2f} {s['mean_ms']:6.2f} |"
+              f"  {s['cpu_median_ms']:8.3f} {s['cpu_p90_ms']:6.2f} {s['cpu_mean_ms']:6.2f} |"
+              f" {s['mean_ms'] / a['mean_ms']:6.2f}x  (prompt encoding + 1st step: {f['median_ms']:.1f} ms wall)")
+    tok = train["per_tokenizer"]
+    print(f"\ntraining step (fwd+bwd+AdamW), batch {train['batch_size']}, prompt {train['prompt_steps']:.0f} steps")
+    print("  tokenizer   wall median ms   p90   samples/s  vs lipvq | CPU median ms  vs lipvq")
+    for t in TOKENIZERS:
+        s = tok[t]
+        print(f"  {t:8s}   {s['median_ms']:13.1f} {s['p90_ms']:7.1f} {s['samples_per_s']:9.1f}"
+              f"   {s['median_ms'] / tok['lipvq']['median_ms']:6.3f}x | {s['cpu_median_ms']:13.1f}"
+              f"   {s['cpu_median_ms'] / tok['lipvq']['cpu_median_ms']:6.3f}x")
+    print("\ntargets                                     wall                 CPU time")
+    for name, t in targets.items():
+        key = "value_ms" if "value_ms" in t else "ratio"
+        print(f"  {name:38s} {t[key]:8.3f} {'MET' if t['met'] else 'NOT MET':8s}  {t[key + '_cpu']:8.3f} "
+              f"{'MET' if t['met_cpu'] else 'NOT MET':8s} (target {t['target']})")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (about a minute)")
@@ -258,37 +315,8 @@ def main(argv: list[str] | None = None) -> int:
     train = bench_training(batch_size=8, rounds=2 if args.quick else 5, steps_per_round=2 if args.quick else 3,
                            warmup=1 if args.quick else 2)
 
-    p100, p400 = icrt["prompt_100"]["per_step"], icrt["prompt_400"]["per_step"]
-    tok = train["per_tokenizer"]
-    ratio_400 = p400["median_ms"] / p100["median_ms"]
-    ratio_train = tok["histat"]["median_ms"] / tok["lipvq"]["median_ms"]
-    targets = {
-        "select_action_100_prompt_le_5ms": {"value_ms": p100["median_ms"], "target": 5.0,
-                                            "met": p100["median_ms"] <= 5.0},
-        "prompt_400_vs_100_le_1.5x": {"ratio": ratio_400, "target": 1.5, "met": ratio_400 <= 1.5},
-        "train_step_histat_vs_lipvq_le_1.05x": {"ratio": ratio_train, "target": 1.05, "met": ratio_train <= 1.05},
-    }
-
-    print("\nselect_action per step (ms)            median     p90    mean  vs ACT mean")
-    act_mean = act["per_step"]["mean_ms"]
-    print(f"  ACT (default, action queue)         {act['per_step']['median_ms']:7.3f} {act['per_step']['p90_ms']:7.3f} "
-          f"{act_mean:7.3f}     1.00x")
-    for m in (100, 400):
-        s = icrt[f"prompt_{m}"]["per_step"]
-        f = icrt[f"prompt_{m}"]["first_call_incl_prompt_encoding"]
-        print(f"  icrt_histat, {m:3d}-step prompt       {s['median_ms']:7.3f} {s['p90_ms']:7.3f} {s['mean_ms']:7.3f} "
-              f"  {s['mean_ms'] / act_mean:7.2f}x   (first call incl. prompt encoding {f['median_ms']:.1f} ms)")
-    print(f"\ntraining step, batch {train['batch_size']}, prompt {train['prompt_steps']:.0f} steps (ms)"
-          "   median    p90   samples/s  vs lipvq")
-    for t in TOKENIZERS:
-        s = tok[t]
-        print(f"  {t:8s}                         {s['median_ms']:8.1f} {s['p90_ms']:7.1f} {s['samples_per_s']:9.1f}"
-              f"   {s['median_ms'] / tok['lipvq']['median_ms']:6.3f}x")
-    print("\ntargets:")
-    for name, t in targets.items():
-        val = t.get("value_ms", t.get("ratio"))
-        print(f"  {name:40s} {val:8.3f} (target {t['target']})  {'MET' if t['met'] else 'NOT MET'}")
-
+    targets = evaluate_targets(act, icrt, train)
+    print_report(act, icrt, train, targets)
     result = {"machine": info, "command": " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]),
               "quick": args.quick, "select_action_steps": n_steps, "repeats": repeats,
               "load_average_at_end": list(os.getloadavg()),
