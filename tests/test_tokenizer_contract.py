@@ -139,10 +139,14 @@ def test_padding_is_excluded_from_losses(name, batch):
     pad[:, -4:] = True
     noisy = acts.clone()
     noisy[:, -4:] = noisy[:, -4:] + 0.5 * torch.randn(B, 4, D, generator=torch.Generator().manual_seed(3))
-    if tok.min_seq_len > 1:  # chunk tokenizers read the padded actions of later positions' chunks
-        pytest.skip(f"{name} encodes whole chunks; only its metrics read action_is_pad")
     a = tok(acts, ts, action_is_pad=pad)
     b = tok(noisy, ts, action_is_pad=pad)
+    if name not in SELF_SUPERVISED:
+        # bin and FAST have no self-supervised losses for padding to leak into (FAST's chunk at a valid
+        # position legitimately reads later, padded, actions; only the policy's loss trains it).
+        assert a.losses == {} and float(a.loss.detach()) == 0.0 and float(b.loss.detach()) == 0.0
+        return
+    assert a.losses, f"{name} has no named losses to check"
     for key in a.losses:
         assert torch.allclose(a.losses[key], b.losses[key], atol=1e-6), key
 
