@@ -127,6 +127,7 @@ def probe_object_state_dim(task: str, robot: str) -> int:
         has_offscreen_renderer=False,
         use_camera_obs=False,
         ignore_done=True,
+        hard_reset=False,
     )
     try:
         return int(env.reset()["object-state"].shape[0])
