@@ -1,5 +1,13 @@
 """ManiSkill3 as a LeRobot env type: ``--env.type=maniskill --env.task=PickCube-v1``.
 
+    lerobot-eval --policy.path=CKPT --env.type=maniskill --env.task=PickCube-v1 --eval.n_episodes=10
+    lerobot-eval ... --env.obs_type=pixels_agent_pos --env.camera_names='[base_camera,hand_camera]' \
+        --env.use_depth=true --env.observation_height=128 --env.observation_width=128
+
+Tasks: PickCube-v1, PushCube-v1, StackCube-v1 (Panda arm). Physics on the CPU (``physx_cpu``) unless
+torch sees a GPU (``--env.sim_backend=auto``, the default). lerobot-eval reads the task text from the
+env's ``task_description`` attribute and the step limit from ``_max_episode_steps``.
+
 Three pieces live here:
 
 * :class:`ManiSkillEnvConfig` -- the ``EnvConfig`` subclass LeRobot's CLI parses (``lerobot-eval``,

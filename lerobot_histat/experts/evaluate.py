@@ -4,7 +4,8 @@
     python -m lerobot_histat.experts.evaluate --env.type=robosuite --env.task=Lift --num_seeds=100
 
 Seed ``i`` of the run resets the env with ``seed_offset + i`` and hands the expert
-``np.random.default_rng(seed_offset + i)``, so a run is reproducible. The result for the task is merged
+``np.random.default_rng(seed_offset + i)``, so a run is reproducible. An episode counts as a success
+when the env reports ``info["is_success"]`` on any step before it ends. The result for the task is merged
 into ``results/expert_success_<env type>.json`` (other tasks already in the file are kept): success
 count and rate, a Wilson 95 % interval, mean episode length (all episodes and successful ones), the
 failed seeds, wall time, the command and the machine.

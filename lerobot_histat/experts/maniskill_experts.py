@@ -69,6 +69,7 @@ class ManiSkillCubeExpert(ScriptedExpert):
         self.grasp_dz = float(rng.uniform(-0.006, 0.002))  # TCP height relative to the cube centre
         self.xy_jitter = rng.uniform(-0.004, 0.004, size=2)
         self.grasp_wait = int(rng.integers(3, 7))
+        # drawn but unused: kept so the rng stream (and thus recorded demonstrations) stays as evaluated
         self.settle_wait = int(rng.integers(2, 5))
         self.phase = "approach"
         self.phase_steps = 0
