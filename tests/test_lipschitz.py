@@ -53,7 +53,7 @@ def test_paper_mode_rows_have_exact_abs_sum_and_liu_mode_only_shrinks():
 def test_default_init_is_liu_max_row_sum_not_one():
     torch.manual_seed(0)
     layer = LipschitzLinear(128, 208)
-    max_row = float(layer.weight.abs().sum(1).max())
+    max_row = float(layer.weight.detach().abs().sum(1).max())
     assert float(layer.lipschitz_bound().detach()) == pytest.approx(max_row, rel=1e-5)
     assert max_row > 3.0  # so c = 1 (softplus 1.31) would have shrunk the map
     assert F.softplus(torch.tensor(inverse_softplus(50.0))).item() == pytest.approx(50.0, rel=1e-6)

@@ -277,8 +277,8 @@ class HiSTATTokenizer(ActionTokenizer):
         else:
             table_zp, table_a, table_qa = self._code_table()
             a_idx = table_a[z_idx]
-            qa = table_qa[z_idx]
-            qz_prime = table_zp[z_idx] if self.spatial_input != "qa" else None
+            qa = torch.nn.functional.embedding(z_idx, table_qa)
+            qz_prime = torch.nn.functional.embedding(z_idx, table_zp) if self.spatial_input != "qa" else None
         emb = self._decoder_input(None, qz_prime, qa)
         return emb.reshape(b, s, -1), torch.stack([z_idx, a_idx], dim=1).reshape(b, s, 2)
 

@@ -128,7 +128,12 @@ class LipschitzMLP(nn.Module):
         last = len(self.layers) - 1
         for i, (layer, w) in enumerate(zip(self.layers, weights)):
             x = layer(x, w)
-            x = self.hidden_activation(x) if i < last else self.final_activation(x)
+            act = self.hidden_activation if i < last else self.final_activation
+            if not torch.is_grad_enabled() and isinstance(act, (nn.Sigmoid, nn.ReLU, nn.Tanh)):
+                # inference: activate in place, saving one (N, D) allocation and pass
+                x = {nn.Sigmoid: torch.sigmoid_, nn.ReLU: torch.relu_, nn.Tanh: torch.tanh_}[type(act)](x)
+            else:
+                x = act(x)
         return x
 
     def lipschitz_bound(self) -> Tensor:

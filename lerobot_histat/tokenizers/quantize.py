@@ -44,6 +44,37 @@ def code_statistics(indices: Tensor, n_codes: int, weights: Tensor | None) -> tu
     return share, usage, entropy.exp()
 
 
+class _CommitCodebookLosses(torch.autograd.Function):
+    """``(commit, codebook) = (mean_k w_k ||x_k - sg(q_k)||^2, mean_k w_k ||sg(x_k) - q_k||^2)``.
+
+    Both terms have the same value, so it is computed once; the backward routes the commitment
+    gradient only to ``x`` and the codebook gradient only to ``q`` -- exactly the stop-gradients of
+    eqs. 5-6, at one pass over the (N, D) latents instead of four."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, q: Tensor, weights: Tensor | None):
+        diff = x - q
+        rows = diff.pow(2).sum(-1)
+        val = rows.mean() if weights is None else (rows * weights).sum()
+        ctx.save_for_backward(diff, weights)
+        ctx.has_weights = weights is not None
+        return val, val.clone()
+
+    @staticmethod
+    def backward(ctx, g_commit: Tensor, g_codebook: Tensor):
+        diff, weights = ctx.saved_tensors
+        scale = (weights[:, None] if ctx.has_weights else 1.0 / diff.shape[0]) * 2.0
+        base = diff * scale
+        gx = base * g_commit if ctx.needs_input_grad[0] else None
+        gq = base * (-g_codebook) if ctx.needs_input_grad[1] else None
+        return gx, gq, None
+
+
+def commit_codebook_losses(x: Tensor, q: Tensor, weights: Tensor | None) -> tuple[Tensor, Tensor]:
+    """See :class:`_CommitCodebookLosses`."""
+    return _CommitCodebookLosses.apply(x, q, weights)
+
+
 class VectorQuantizer(nn.Module):
     """Nearest-code (L2) vector quantization with a learned codebook (van den Oord et al. 2017).
 
@@ -117,8 +148,7 @@ class VectorQuantizer(nn.Module):
             self._maintain(x, weights)
         indices = self.nearest(x)
         codes = self.lookup(indices)
-        commit = reduce_rows(sq_norm_rows(x - codes.detach()), weights)
-        codebook = reduce_rows(sq_norm_rows(x.detach() - codes), weights)
+        commit, codebook = commit_codebook_losses(x, codes, weights)
         quantized = x + (codes - x).detach()
         usage = perplexity = None
         if self.training or with_stats:
