@@ -106,6 +106,16 @@ def test_optim_groups_and_bc_baseline(state_ds):
         p.numel() for p in policy.parameters() if p.requires_grad)
     opt = cfg.get_optimizer_preset().build(groups)
     assert [g["lr"] for g in opt.param_groups] == [cfg.optimizer_lr, cfg.tokenizer_lr]
+    # LeRobot's scheduler scales each group's own lr: the tokenizer keeps its ratio to the policy lr.
+    cfg.use_scheduler = True
+    sched = cfg.get_scheduler_preset().build(opt, num_training_steps=100)
+    for _ in range(3):
+        opt.step()
+        sched.step()
+    lrs = [g["lr"] for g in opt.param_groups]
+    assert 0 < lrs[0] < cfg.optimizer_lr and lrs[1] / lrs[0] == pytest.approx(cfg.tokenizer_lr / cfg.optimizer_lr)
+    cfg.use_scheduler = False
+    opt = cfg.get_optimizer_preset().build(groups)
     loss, info = policy.forward(_batch(state_ds, cfg, pre))
     assert info["prompt_steps"] == 0.0 and torch.isfinite(loss)
     loss.backward()
