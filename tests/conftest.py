@@ -9,4 +9,5 @@ os.environ.setdefault("WANDB_MODE", "disabled")
 
 import torch  # noqa: E402
 
-torch.set_num_threads(min(2, os.cpu_count() or 1))
+# One thread: tiny models run faster single-threaded, and CI's 2 cores are shared with subprocesses.
+torch.set_num_threads(1)

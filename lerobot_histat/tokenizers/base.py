@@ -82,6 +82,11 @@ class ActionTokenizer(nn.Module, abc.ABC):
         policy sees them; ``episode_index`` ``(N,)`` lets chunked tokenizers keep chunks inside one
         episode). No-op for tokenizers that learn everything by gradient descent."""
 
+    def flops_per_action(self, training: bool = False) -> int:
+        """FLOPs per action (2 x multiply-adds) of ``encode`` (``training=False``) or of one training
+        step (forward + backward + update). Used by ``benchmarks/tokenizer_speed.py``."""
+        raise NotImplementedError
+
     # -- the three operations -----------------------------------------------------------------------
     @abc.abstractmethod
     def forward(self, actions: Tensor, timestamps: Tensor | None = None,
