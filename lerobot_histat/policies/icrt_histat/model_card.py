@@ -127,7 +127,8 @@ so the prompt selects which task to do.
 ## Prompts at inference
 
 `reset()` picks a prompt demonstration for the task text LeRobot passes with the observation and
-encodes it once. By default it comes from the training dataset, which must be on disk:
+encodes it once. By default it comes from the training dataset, which must be on disk (the root is the
+path on the machine that trained the policy):
 {% for k, v in prompt_fields.items() %}
 - `{{ k }}`: `{{ v }}`{% endfor %}
 
@@ -267,7 +268,9 @@ def card_inputs(
         dataset_repo_id=dataset_repo_id,
         tokenizer_type=tokenizer_type,
         tokenizer_fields=tok_fields,
-        architecture=_pick(config, _ARCHITECTURE_FIELDS),
+        architecture={k: v for k, v in _pick(config, _ARCHITECTURE_FIELDS).items()
+                      # the camera backbone only matters when the policy has cameras
+                      if k != "vision_backbone" or getattr(config, "image_features", None)},
         prompt_fields={k: v for k, v in _pick(config, _PROMPT_FIELDS).items()} or {"prompt_dataset_repo_id": dataset_repo_id},
         training=training_info(cfg, num_processes),
         dataset=dataset_info(dataset_meta),
