@@ -10,7 +10,9 @@ For ManiSkill PickCube-v1 and robosuite Lift it measures
   durability costs (``--checkpoint_every`` = all episodes). Failed attempts count in the time.
 
 Each row's ``ratio`` is its rate divided by the baseline (``step``, state observations) of the same env,
-measured in the same run. Prints a table and writes ``results/env_throughput.json``.
+measured in the same run. Every row is run ``--repeats`` times (3; 1 with ``--quick``) and the best rate
+is reported (the median and all runs are in the JSON): on a shared machine other jobs only ever slow a
+run down, so the best run is the closest to the machine's own speed. The load average is recorded. Prints a table and writes ``results/env_throughput.json``.
 
     python benchmarks/env_throughput.py            # full
     python benchmarks/env_throughput.py --quick    # fewer steps / episodes (about 3-4 minutes on 2 cores)
@@ -120,9 +122,12 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="fewer steps and episodes")
     ap.add_argument("--env_types", default="robosuite,maniskill")
     ap.add_argument("--out", default="results/env_throughput.json")
+    ap.add_argument("--repeats", type=int, default=0,
+                    help="runs per row, the best is reported (other jobs slow single runs); default 3, 1 with --quick")
     args = ap.parse_args()
+    args.repeats = args.repeats or (1 if args.quick else 3)
     logging.basicConfig(level=logging.WARNING)
-    n_steps_state, n_steps_cam, n_eps = (200, 60, 2) if args.quick else (1000, 300, 5)
+    n_steps_state, n_steps_cam, n_eps = (200, 60, 2) if args.quick else (600, 150, 4)
 
     plan = []
     for env_type in [e.strip() for e in args.env_types.split(",") if e.strip()]:
@@ -142,7 +147,11 @@ def main() -> None:
         print(f"... {env_type} {mode} {obs}", file=sys.stderr, flush=True)
         row = {"env": f"{env_type}:{TASKS[env_type]}", "mode": mode, "obs": obs}
         try:
-            row.update(fn())
+            runs = [fn() for _ in range(args.repeats)]
+            best = max(runs, key=lambda r: r["rate"])
+            row.update(best)
+            row["rates_all_repeats"] = [r["rate"] for r in runs]
+            row["rate_median"] = float(np.median(row["rates_all_repeats"]))
         except Exception as e:  # noqa: BLE001  (one env type missing must not hide the others)
             row.update({"rate": None, "error": f"{type(e).__name__}: {e}"})
             traceback.print_exc()
@@ -166,6 +175,7 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"quick": args.quick, "machine": info, "command": " ".join(sys.argv),
                                "baseline": "step with state observations, same env, same run",
+                               "repeats": args.repeats, "reported": "best of the repeats",
                                "rows": rows}, indent=1))
     print(f"wrote {out}")
 
