@@ -59,6 +59,7 @@ def test_features_and_policy_keys(robot, task, state_dim, env_dim):
         ({"robot": "Baxter"}, "Panda, UR5e"),
         ({"camera_names": ["agentview", "ceilingcam"]}, "robot0_eye_in_hand"),
         ({"control_mode": "TELEKINESIS"}, "OSC_POSE"),
+        ({"robot": "UR5e", "control_mode": "IK_POSE"}, "OSC_POSITION"),
         ({"obs_type": "pixels_only"}, "pixels_agent_pos"),
         ({"task": "TwoArmLift"}, "Lift, NutAssembly"),  # two-arm tasks are not offered
     ],
@@ -82,6 +83,19 @@ def test_other_registered_task_is_accepted_with_probed_dims():
     bad = RobosuiteEnvConfig(task="NutAssemblySquare", obs_type="state", camera_names=["nutcam"])
     with pytest.raises(ValueError, match="valid choices: .*agentview"):
         bad.make_single_env(render_mode=None).reset(seed=0)
+
+
+@pytest.mark.parametrize(("robot", "mode", "dim"), [("Panda", "OSC_POSITION", 4), ("UR5e", "JOINT_VELOCITY", 7)])
+def test_other_control_modes(robot, mode, dim):
+    cfg = RobosuiteEnvConfig(task="Lift", robot=robot, obs_type="state", control_mode=mode)
+    assert cfg.features["action"].shape == (dim,)
+    env = cfg.make_single_env(render_mode=None)
+    try:
+        env.reset(seed=0)
+        assert env.action_space.shape == (dim,) and len(env.action_names) == dim
+        env.step(np.zeros(dim, dtype=np.float32))
+    finally:
+        env.close()
 
 
 # -- env through LeRobot's make_env ----------------------------------------------------------------
@@ -289,5 +303,7 @@ def test_lerobot_train_and_eval_act_on_robosuite(tmp_path: Path):
         check=True,
     )
     info = json.loads((eval_out / "eval_info.json").read_text())
+    print("lerobot-eval overall:", json.dumps(info["overall"]))  # visible with pytest -s
     assert info["overall"]["n_episodes"] == 2
+    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
     assert len(list((eval_out / "videos").rglob("*.mp4"))) >= 1

@@ -53,6 +53,8 @@ logger = logging.getLogger(__name__)
 ROBOT_DIMS: dict[str, tuple[int, int]] = {"Panda": (2, 7), "UR5e": (6, 6)}
 #: Part controllers for the arm (robosuite's ``ALL_PART_CONTROLLERS`` minus torque control).
 CONTROL_MODES: tuple[str, ...] = ("OSC_POSE", "OSC_POSITION", "IK_POSE", "JOINT_POSITION", "JOINT_VELOCITY")
+#: Robots (of ours) that robosuite's IK_POSE controller supports.
+IK_ROBOTS: tuple[str, ...] = ("Panda",)
 #: Cameras of robosuite's table-top arena with a single robot (checked again on the built model).
 TABLETOP_CAMERAS: tuple[str, ...] = (
     "frontview",
@@ -143,12 +145,12 @@ def controller_config(robot: str, control_mode: str) -> dict:
     _robosuite()
     from robosuite.controllers import load_composite_controller_config, load_part_controller_config
 
-    cfg = load_composite_controller_config(robot=robot)
+    cfg = load_composite_controller_config(robot=robot)  # body_parts: {"right": <arm part config>}
     if control_mode != "OSC_POSE":  # OSC_POSE is already the default of Panda's and UR5e's configs
-        arm = copy.deepcopy(cfg["body_parts"]["arms"]["right"])
+        arm = copy.deepcopy(cfg["body_parts"]["right"])
         part = load_part_controller_config(default_controller=control_mode)
         part["gripper"] = arm.get("gripper", {"type": "GRIP"})
-        cfg["body_parts"]["arms"]["right"] = part
+        cfg["body_parts"]["right"] = part
     return cfg
 
 
@@ -194,6 +196,11 @@ class RobosuiteEnvConfig(EnvConfig):
             raise ValueError(
                 f"unknown control_mode {self.control_mode!r}; valid choices: {', '.join(CONTROL_MODES)}"
             )
+        if self.control_mode == "IK_POSE" and self.robot not in IK_ROBOTS:
+            valid = [m for m in CONTROL_MODES if m != "IK_POSE"]
+            raise ValueError(
+                f"robosuite's IK_POSE controller does not support {self.robot}; valid choices: {', '.join(valid)}"
+            )
         if self.obs_type not in ("state", "pixels_agent_pos"):
             raise ValueError(f"unknown obs_type {self.obs_type!r}; valid choices: state, pixels_agent_pos")
         if isinstance(self.camera_names, str):  # allow "--env.camera_names=a,b" style input
@@ -205,8 +212,11 @@ class RobosuiteEnvConfig(EnvConfig):
             raise ValueError("obs_type='pixels_agent_pos' needs at least one camera in camera_names")
         if self.episode_length is None:
             self.episode_length = DEFAULT_EPISODE_LENGTHS.get(self.task, FALLBACK_EPISODE_LENGTH)
-        if self.episode_length < 1:
-            raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
+        for name in ("episode_length", "observation_height", "observation_width", "render_size", "fps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.depth_max_m <= 0:
+            raise ValueError(f"depth_max_m must be > 0 (metres), got {self.depth_max_m}")
 
         gripper_dims, joints = ROBOT_DIMS[self.robot]
         self.features = {
@@ -356,6 +366,12 @@ class RobosuiteEnv(gym.Env):
                     "MUJOCO_GL=osmesa (needs libosmesa6); see scripts/setup_system.sh."
                 ) from e
             raise
+        if env.action_dim != cfg.action_dim:  # our static table disagrees with robosuite: say so
+            env.close()
+            raise RuntimeError(
+                f"robosuite {cfg.task}/{cfg.robot} with {cfg.control_mode} has {env.action_dim}-d actions, "
+                f"expected {cfg.action_dim}; this control mode is not supported for this robot"
+            )
         valid = tuple(env.sim.model.camera_names)
         try:
             cfg._check_cameras(valid)
