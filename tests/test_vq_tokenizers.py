@@ -274,11 +274,13 @@ def test_histat_trains_on_multiphase_trajectories(synthetic, one_thread):
     X, T = synthetic
     torch.manual_seed(0)
     tok = HiSTATTokenizer(HiSTATConfig(codebook_init="batch"))
-    out = _train(tok, X, T, steps=300)
+    out = _train(tok, X, T, steps=500)
     ratio = out.metrics["recon_mse"] / float(X.var())
     print(f"HiST-AT: recon MSE / variance = {ratio:.3f}, metrics = {out.metrics}")
-    # 16 action prototypes bound the reconstruction: k-means with 16 centres reaches ~0.13x here.
-    assert ratio < 0.3
+    # The spatial decoder reads Q^A, one of 16 action prototypes per action, so the error is bounded
+    # below by 16-centre k-means on the actions: ~0.13x the variance on this data. Measured after 500
+    # steps: 0.21 (seed 0) and 0.21 (seed 1); 0.26 / 0.23 after 300 steps.
+    assert ratio < 0.25
     assert out.codes[..., 0].unique().numel() >= 8  # of 64 sub-action codes
     assert out.codes[..., 1].unique().numel() >= 4  # of 16 action codes
     assert out.metrics["temp_mse"] < 0.5 * float(T.var())  # beats predicting the mean timestamp

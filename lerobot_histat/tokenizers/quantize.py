@@ -94,7 +94,7 @@ class VectorQuantizer(nn.Module):
     training batch).
     """
 
-    def __init__(self, dim: int, n_codes: int, dead_code_threshold: float = 0.05, ema_decay: float = 0.9,
+    def __init__(self, dim: int, n_codes: int, dead_code_threshold: float = 0.1, ema_decay: float = 0.8,
                  init: str = "random"):
         super().__init__()
         if init not in CODEBOOK_INITS:

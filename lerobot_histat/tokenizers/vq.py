@@ -29,8 +29,12 @@ class VQConfig(TokenizerConfig):
     n_codes: int = 1024
     beta: float = 0.25  # weight of commitment + codebook losses
     codebook_init: str = "random"
-    dead_code_threshold: float = 0.05  # fraction of a uniform share; 0 disables re-seeding
-    ema_decay: float = 0.9
+    # Dead-code re-seeding: a code whose EMA usage share falls below this fraction of a uniform share
+    # is replaced by a random batch latent (0 disables). Decay 0.8 as HVQ. On the synthetic data of
+    # tests/test_vq_tokenizers.py thresholds 0.05-0.2 differed within seed noise; 0 (off) collapsed
+    # HiST-AT to 4 of 64 / 3 of 16 codes and doubled its reconstruction error.
+    dead_code_threshold: float = 0.1
+    ema_decay: float = 0.8
 
     def __post_init__(self) -> None:
         if self.codebook_init not in CODEBOOK_INITS:
