@@ -25,7 +25,9 @@ ALL_TOKENIZERS = ("histat", "lipvq", "vq", "lfq", "fast", "bin", "mlp")
 
 # Synthetic dataset used by every integration test: several tasks, several episodes each, state + a
 # small camera. Episodes of 30 frames keep prompts short enough for a 2-core CPU.
-DATASET_KW = dict(n_tasks=3, episodes_per_task=3, episode_len=30, state_dim=8, action_dim=7, camera=(32, 32), fps=10)
+DATASET_KW = dict(
+    n_tasks=3, episodes_per_task=3, episode_len=30, state_dim=8, action_dim=7, camera=(32, 32), fps=10
+)
 
 # A tiny icrt_histat model (the defaults are sized for real training, not for a 3-step smoke run).
 TINY_POLICY_ARGS: dict[str, str] = {
@@ -109,12 +111,15 @@ def run_logged(cmd: list[str], log_path: Path, timeout: float, env: dict[str, st
     """Run ``cmd`` with stdout+stderr to ``log_path``; raise with the log's tail if it fails."""
     t0 = time.perf_counter()
     with open(log_path, "w") as f:
-        proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env or subprocess_env(), timeout=timeout)
+        proc = subprocess.run(
+            cmd, stdout=f, stderr=subprocess.STDOUT, env=env or subprocess_env(), timeout=timeout
+        )
     log = log_path.read_text()
     logger.info("%s: rc=%d in %.1f s", " ".join(map(str, cmd[:3])), proc.returncode, time.perf_counter() - t0)
     if proc.returncode != 0:
-        raise AssertionError(f"command failed (rc={proc.returncode}): {' '.join(map(str, cmd))}\n--- log tail ---\n"
-                             + log[-6000:])
+        raise AssertionError(
+            f"command failed (rc={proc.returncode}): {' '.join(map(str, cmd))}\n--- log tail ---\n" + log[-6000:]
+        )
     return log
 
 

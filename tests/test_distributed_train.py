@@ -18,8 +18,6 @@ from __future__ import annotations
 import json
 import socket
 import textwrap
-from pathlib import Path
-
 import pytest
 
 from _integration_common import DATASET_KW, TORCHRUN, cli_args, last_checkpoint, run_logged, subprocess_env
@@ -50,7 +48,8 @@ _LAUNCHER = textwrap.dedent(
 
     def sample(self, query_episodes, task_indices):
         out = _sample(self, query_episodes, task_indices)
-        _write({"event": "sample", "rank": int(self.rank), "query": query_episodes.tolist(), "prompt": out[1]})
+        _write({"event": "sample", "rank": int(self.rank), "query": query_episodes.tolist(),
+                "prompt": out[1]})
         return out
 
 
@@ -86,8 +85,8 @@ def test_torchrun_two_cpu_processes(tmp_path, dataset_root):
     prompt_logs = tmp_path / "prompts"
     prompt_logs.mkdir()
     out = tmp_path / "train_out"
-    cmd = [str(TORCHRUN), "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
-           "--master_port", str(_free_port()), str(launcher), *cli_args(dataset_root, TRAIN_REPO, out, "histat")]
+    cmd = [str(TORCHRUN), "--nproc_per_node", "2", "--master_addr", "127.0.0.1", "--master_port",
+           str(_free_port()), str(launcher), *cli_args(dataset_root, TRAIN_REPO, out, "histat")]
     env = subprocess_env(ACCELERATE_USE_CPU="1", OMP_NUM_THREADS="1", HISTAT_PROMPT_LOG_DIR=str(prompt_logs))
     log = run_logged(cmd, tmp_path / "torchrun.log", timeout=600, env=env)
 

@@ -54,8 +54,8 @@ class _HubRecorder:
             (dest / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(folder / name, dest / name)
         self.uploads.append({"repo_id": repo_id, "files": sorted(kept), "message": commit_message})
-        return CommitInfo(commit_url=f"https://huggingface.co/{repo_id}/commit/0", commit_message=commit_message or "",
-                          commit_description="", oid="0")
+        return CommitInfo(commit_url=f"https://huggingface.co/{repo_id}/commit/0",
+                          commit_message=commit_message or "", commit_description="", oid="0")
 
 
 @pytest.fixture()

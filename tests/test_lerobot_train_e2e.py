@@ -38,7 +38,8 @@ from _integration_common import (
 
 CLI_TIER = ("histat", "fast", "bin")  # real console script in the default tier; the rest in-process
 TRAIN_REPO = "local/it_e2e"
-N_STEPS_NEW_EPISODE = 6  # select_action calls on the new episode (> chunk_size: chunks overlap in the ensemble)
+# select_action calls on the new episode (> chunk_size: several chunks overlap in the temporal ensemble)
+N_STEPS_NEW_EPISODE = 6
 
 
 def _params():
@@ -171,7 +172,9 @@ def test_lerobot_train_checkpoint_reload_and_prompted_actions(tok, mode, dataset
     action_dim = DATASET_KW["action_dim"]
     assert a1.shape == (N_STEPS_NEW_EPISODE, action_dim)
     assert torch.isfinite(a1).all()
-    assert torch.equal(a1, a2), f"{tok}: two reloads of one checkpoint disagree: max |d| {(a1 - a2).abs().max()}"
+    assert torch.equal(a1, a2), (
+        f"{tok}: two reloads of one checkpoint disagree: max |d| {(a1 - a2).abs().max()}"
+    )
     # Running the same reload again after reset() repeats itself (no state leaks across episodes).
     assert torch.equal(rollout(p1, pre1, post1, frames), a1)
     # The prompt is part of the input: another task's demonstration changes the actions.
@@ -189,7 +192,8 @@ def histat_ckpt(datasets, train_runs) -> Path:
 
 
 def test_checkpoint_of_another_policy_type_is_refused(tmp_path):
-    """A LeRobot ACT checkpoint handed to ICRTHistatPolicy.from_pretrained: clear error, not a crash deep inside."""
+    """A LeRobot ACT checkpoint handed to ICRTHistatPolicy.from_pretrained: a clear error, not a crash
+    deep inside the constructor."""
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.act.configuration_act import ACTConfig
     from lerobot.policies.act.modeling_act import ACTPolicy
@@ -225,7 +229,8 @@ def test_dataset_features_that_do_not_match_the_checkpoint(tmp_path, histat_ckpt
     meta = LeRobotDatasetMetadata("local/state6", root=tmp_path / "ds6")
     cfg = PreTrainedConfig.from_pretrained(histat_ckpt)
     cfg.pretrained_path = histat_ckpt
-    with pytest.raises(ValueError, match=r"observation\.state.*\(6,\).*\(8,\)|observation\.state.*\(8,\).*\(6,\)"):
+    shapes = r"observation\.state.*\(6,\).*\(8,\)|observation\.state.*\(8,\).*\(6,\)"
+    with pytest.raises(ValueError, match=shapes):
         make_policy(cfg, ds_meta=meta)
 
 

@@ -47,7 +47,9 @@ def _discover() -> dict:
         [sys.executable, "-c", _SCRIPT], capture_output=True, text=True, env=subprocess_env(), timeout=180
     )
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-    assert proc.returncode == 0 and lines, f"discovery script failed (rc={proc.returncode}):\n{proc.stderr[-5000:]}"
+    assert proc.returncode == 0 and lines, (
+        f"discovery script failed (rc={proc.returncode}):\n{proc.stderr[-5000:]}"
+    )
     # register_third_party_plugins swallows import errors and only logs them; surface them here.
     assert "Could not import third-party plugin" not in proc.stderr, proc.stderr[-5000:]
     return json.loads(lines[-1][len("RESULT "):])

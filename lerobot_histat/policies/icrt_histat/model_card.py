@@ -34,7 +34,8 @@ POLICY_TYPE = "icrt_histat"
 TOKENIZER_DESCRIPTIONS: dict[str, str] = {
     "histat": "HiST-AT, the hierarchical spatiotemporal action tokenizer (two-level vector quantisation "
     "with a Lipschitz-constrained encoder and temporal conditioning; the paper's method)",
-    "lipvq": "LipVQ-VAE: a VQ-VAE whose encoder ends in a Lipschitz-constrained linear layer and one flat codebook",
+    "lipvq": "LipVQ-VAE: a VQ-VAE whose encoder ends in a Lipschitz-constrained linear layer, with one flat "
+    "codebook",
     "vq": "VQ-VAE: a plain vector-quantised autoencoder with one flat codebook",
     "lfq": "LFQ-VAE: lookup-free quantisation (each latent dimension quantised to its sign, MAGVIT-v2)",
     "fast": "FAST: DCT of action chunks, scaled and rounded, then byte-pair encoded (fitted on the dataset)",
@@ -254,7 +255,7 @@ def card_inputs(
 ) -> CardInputs:
     """Collect the card's content from the policy config, the training config and dataset metadata."""
     if not dataset_repo_id:
-        raise ValueError("dataset_repo_id is empty; pass the repo id of the dataset the policy was trained on.")
+        raise ValueError("dataset_repo_id is empty; pass the repo id of the dataset the policy was trained on")
     tokenizer_type = tokenizer_type or tokenizer_type_of(config)
     tok_cfg = getattr(config, "tokenizer", None)
     tok_fields: dict[str, Any] = {}
@@ -271,7 +272,7 @@ def card_inputs(
         architecture={k: v for k, v in _pick(config, _ARCHITECTURE_FIELDS).items()
                       # the camera backbone only matters when the policy has cameras
                       if k != "vision_backbone" or getattr(config, "image_features", None)},
-        prompt_fields={k: v for k, v in _pick(config, _PROMPT_FIELDS).items()} or {"prompt_dataset_repo_id": dataset_repo_id},
+        prompt_fields=_pick(config, _PROMPT_FIELDS) or {"prompt_dataset_repo_id": dataset_repo_id},
         training=training_info(cfg, num_processes),
         dataset=dataset_info(dataset_meta),
         input_features=_features(getattr(config, "input_features", None)),
