@@ -431,3 +431,41 @@ def test_compaction_keeps_values_and_survives_interruption(tmp_path):
                                           env_observation_width=64), expert_factory=fake_expert_factory)
     assert [r.total for r in reports] == [4, 4] and not old.exists() and not tmp.exists()
     assert load(root).num_episodes == 8 and rec.data_file_count(root) == 1
+
+
+def _record_real(tmp_path, env_type: str, **env_kw):
+    cls = _real_env_config(env_type)
+    root = tmp_path / env_type
+    cfg = rec.RecordConfig(env=cls(**env_kw), root=str(root), repo_id="local/fake", num_episodes=1, seed=0,
+                           use_videos=False)
+    reports = rec.record_dataset(cfg)
+    return cfg, reports, load(root)
+
+
+def test_real_robosuite_lift_state_recording(tmp_path):
+    cfg, reports, ds = _record_real(tmp_path, "robosuite", task="Lift", obs_type="state")
+    assert reports[0].recorded == 1 and ds.num_episodes == 1
+    assert ds.fps == cfg.env.fps and ds.meta.robot_type == "Panda"
+    assert ds.features["observation.state"]["shape"] == cfg.env.features["agent_pos"].shape
+    assert ds.features["observation.environment_state"]["shape"] == cfg.env.features["environment_state"].shape
+    assert ds.features["action"]["shape"] == (7,)
+    from lerobot_histat.envs.robosuite import TASK_DESCRIPTIONS
+
+    assert list(ds.meta.tasks.index) == [TASK_DESCRIPTIONS["Lift"]]
+    # the stored episode ends in success: by the last stored frame (one step before success) the cube
+    # (environment_state[:3] is its position) has left the table
+    es = np.stack(ds.hf_dataset["observation.environment_state"])
+    assert es[-1, 2] > es[0, 2] + 0.002
+
+
+@pytest.mark.slow
+def test_real_maniskill_two_tasks_with_camera(tmp_path):
+    cfg, reports, ds = _record_real(tmp_path, "maniskill", task="PickCube-v1", obs_type="pixels_agent_pos",
+                                    camera_names=["base_camera"])
+    assert ds.features["observation.images.base_camera"]["shape"] == (64, 64, 3)
+    root = tmp_path / "maniskill"
+    cls = _real_env_config("maniskill")
+    more = rec.RecordConfig(env=cls(task="PushCube-v1", obs_type="pixels_agent_pos", camera_names=["base_camera"]),
+                            root=str(root), repo_id="local/fake", num_episodes=1, use_videos=False)
+    rec.record_dataset(more)
+    assert load(root).num_episodes == 2 and len(load(root).meta.tasks) == 2
