@@ -126,7 +126,9 @@ def _comparable(ft: Mapping[str, Any]) -> tuple:
     return dtype, tuple(ft.get("shape", ()))
 
 
-def feature_differences(existing: Mapping[str, dict], new: Mapping[str, dict]) -> list[str]:
+def feature_differences(
+    existing: Mapping[str, dict], new: Mapping[str, dict], labels: tuple[str, str] = ("existing", "new")
+) -> list[str]:
     """Human-readable differences between an existing dataset's features and the ones to be written.
 
     Image vs video storage counts as the same feature (LeRobot reads both); LeRobot's default columns
@@ -134,10 +136,11 @@ def feature_differences(existing: Mapping[str, dict], new: Mapping[str, dict]) -
     """
     existing = {k: v for k, v in existing.items() if k not in DEFAULT_FEATURE_KEYS}
     new = {k: v for k, v in new.items() if k not in DEFAULT_FEATURE_KEYS}
-    diffs = [f"missing in the new recording: {k!r}" for k in sorted(set(existing) - set(new))]
-    diffs += [f"not in the existing dataset: {k!r}" for k in sorted(set(new) - set(existing))]
+    a_name, b_name = labels
+    diffs = [f"{k!r} only in {a_name}" for k in sorted(set(existing) - set(new))]
+    diffs += [f"{k!r} only in {b_name}" for k in sorted(set(new) - set(existing))]
     for key in sorted(set(existing) & set(new)):
         a, b = _comparable(existing[key]), _comparable(new[key])
         if a != b:
-            diffs.append(f"{key!r}: existing dtype/shape {a}, new {b}")
+            diffs.append(f"{key!r}: dtype/shape {a} in {a_name}, {b} in {b_name}")
     return diffs

@@ -493,7 +493,8 @@ def check_compatible(root: Path, features: dict, fps: int, robot_type: str) -> N
     from lerobot.datasets.io_utils import load_info
 
     info = load_info(root)
-    problems = [f"features: {d}" for d in ft.feature_differences(info.features, features)]
+    diffs = ft.feature_differences(info.features, features, ("the existing dataset", "the new recording"))
+    problems = [f"features: {d}" for d in diffs]
     if int(info.fps) != int(fps):
         problems.append(f"fps: existing {info.fps}, new {fps}")
     if (info.robot_type or None) != (robot_type or None):
@@ -623,7 +624,7 @@ def record_dataset(cfg: RecordConfig, expert_factory: Callable | None = None) ->
             recorders.append(TaskRecorder(cfg, env_cfg, expert_factory))
         first = recorders[0]
         for rec in recorders[1:]:
-            diffs = ft.feature_differences(first.features, rec.features)
+            diffs = ft.feature_differences(first.features, rec.features, (first.env_cfg.task, rec.env_cfg.task))
             if diffs or rec.fps != first.fps:
                 raise DatasetMismatchError(
                     f"tasks {first.env_cfg.task!r} and {rec.env_cfg.task!r} give different dataset features "
@@ -728,6 +729,9 @@ def main() -> None:
             e = e.__cause__
             causes.append(f"{type(e).__name__}: {e}")
         raise SystemExit("error: " + "\n  caused by ".join(causes)) from None
+    except (DatasetMismatchError, ValueError) as e:  # bad input: the message names problem and fix
+        logger.debug("bad input", exc_info=True)
+        raise SystemExit(f"error: {e}") from None
 
 
 if __name__ == "__main__":
