@@ -53,6 +53,8 @@ logger = logging.getLogger(__name__)
 ROBOT_DIMS: dict[str, tuple[int, int]] = {"Panda": (2, 7), "UR5e": (6, 6)}
 #: Part controllers for the arm (robosuite's ``ALL_PART_CONTROLLERS`` minus torque control).
 CONTROL_MODES: tuple[str, ...] = ("OSC_POSE", "OSC_POSITION", "IK_POSE", "JOINT_POSITION", "JOINT_VELOCITY")
+#: Seed of numpy's global RNG while robosuite builds the model (see RobosuiteEnv._build).
+BUILD_SEED = 0
 #: Robots (of ours) that robosuite's IK_POSE controller supports.
 IK_ROBOTS: tuple[str, ...] = ("Panda",)
 #: Cameras of robosuite's table-top arena with a single robot (checked again on the built model).
@@ -186,6 +188,7 @@ class RobosuiteEnvConfig(EnvConfig):
     render_camera: str = "frontview"
     render_mode: str = "rgb_array"
     terminate_on_success: bool = True
+    hard_reset: bool = False  # rebuild the MuJoCo model on every reset (slower; re-samples cube sizes)
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -347,7 +350,9 @@ class RobosuiteEnv(gym.Env):
             control_freq=cfg.fps,
             horizon=cfg.episode_length,
             ignore_done=True,  # we count steps ourselves (truncation) and end on success
-            hard_reset=False,  # reloading the MJCF every reset costs ~0.5 s and changes nothing here
+            # hard_reset=True rebuilds the model every reset (re-drawing model-level randomness such
+            # as Lift's cube size, ~0.5 s each); off by default for speed.
+            hard_reset=cfg.hard_reset,
         )
         if pixels:
             kwargs.update(
@@ -357,7 +362,11 @@ class RobosuiteEnv(gym.Env):
                 camera_depths=cfg.use_depth,
             )
         try:
-            env = robosuite.make(cfg.task, **kwargs)
+            # Model-level randomness (e.g. Lift's cube size) is drawn from numpy's global RNG when
+            # the model is built: seed it so that every process builds the same scene model and a
+            # reset seed means the same episode everywhere.
+            with _seeded_global_numpy(BUILD_SEED):
+                env = robosuite.make(cfg.task, **kwargs)
         except Exception as e:  # robosuite raises bare errors for unknown cameras, GL failures, ...
             if "camera" in str(e).lower() or "GL" in str(e) or "EGL" in str(e):
                 raise RuntimeError(
