@@ -171,6 +171,28 @@ def test_reset_seed_determines_the_scene_and_actions_move_the_arm():
         env.close()
 
 
+_RESET_STATE = r"""
+import json
+from lerobot_histat.envs.robosuite import RobosuiteEnvConfig
+env = RobosuiteEnvConfig(task="Lift", robot="Panda", obs_type="state").make_single_env(render_mode=None)
+obs, _ = env.reset(seed=5)
+print(json.dumps(obs["environment_state"].tolist()))
+"""
+
+
+def test_reset_seed_gives_the_same_episode_in_another_process():
+    """The scene model (Lift's cube size is random) is built under a fixed seed, so seed -> episode
+    holds across processes, not only within one (recorded datasets and success rates rely on it)."""
+    out = subprocess.run([sys.executable, "-c", _RESET_STATE], check=True, capture_output=True, text=True)
+    other = np.array(json.loads(out.stdout.strip().splitlines()[-1]), dtype=np.float32)
+    env = RobosuiteEnvConfig(task="Lift", robot="Panda", obs_type="state").make_single_env(render_mode=None)
+    try:
+        obs, _ = env.reset(seed=5)
+        np.testing.assert_array_equal(obs["environment_state"], other)
+    finally:
+        env.close()
+
+
 def test_depth_image_is_uint8_with_documented_scale():
     cfg = RobosuiteEnvConfig(task="Lift", robot="Panda", camera_names=["agentview"], use_depth=True)
     env = cfg.make_single_env(render_mode=None)
