@@ -57,10 +57,16 @@ import logging
 from dataclasses import dataclass, field
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
+from torch.nn import functional as F
 
 from lerobot_histat.tokenizers import register_tokenizer
-from lerobot_histat.tokenizers.base import ActionTokenizer, TokenizerConfig, TokenizerInputError, TokenizerOutput
+from lerobot_histat.tokenizers.base import (
+    ActionTokenizer,
+    TokenizerConfig,
+    TokenizerInputError,
+    TokenizerOutput,
+)
 from lerobot_histat.tokenizers.layers import (
     build_mlp,
     chunk_positions,
@@ -91,8 +97,10 @@ def check_codes(name: str, codes: Tensor, n_levels: int, sizes: tuple[int, ...])
     for level, size in enumerate(sizes):
         c = codes[..., level]
         if c.numel() and (c.min() < 0 or c.max() >= size):
-            raise TokenizerInputError(f"{name}.decode: level-{level} codes must lie in [0, {size}), got "
-                                      f"[{int(c.min())}, {int(c.max())}]; were they made by another tokenizer?")
+            raise TokenizerInputError(
+                f"{name}.decode: level-{level} codes must lie in [0, {size}), got "
+                f"[{int(c.min())}, {int(c.max())}]; were they made by another tokenizer?"
+            )
 
 
 @dataclass
@@ -148,7 +156,8 @@ class HiSTATTokenizer(ActionTokenizer):
         self.encoder = build_mlp([c.action_dim, *c.encoder_dims], final_activation="gelu")
         self.f_psi = LipschitzMLP([c.encoder_dims[-1], c.latent_dim], final_activation="sigmoid",
                                   mode=c.lipschitz_mode)
-        vq_kwargs = dict(dead_code_threshold=c.dead_code_threshold, ema_decay=c.ema_decay, init=c.codebook_init)
+        vq_kwargs = dict(dead_code_threshold=c.dead_code_threshold, ema_decay=c.ema_decay,
+                         init=c.codebook_init)
         self.quant_z = VectorQuantizer(c.latent_dim, c.n_sub_codes, **vq_kwargs)
         if c.hierarchical:
             self.f_omega = LipschitzMLP([c.latent_dim] * (c.omega_depth + 1), hidden_activation="relu",
@@ -281,8 +290,8 @@ class HiSTATTokenizer(ActionTokenizer):
         else:
             table_zp, table_a, table_qa = self._code_table()
             a_idx = table_a[z_idx]
-            qa = torch.nn.functional.embedding(z_idx, table_qa)
-            qz_prime = torch.nn.functional.embedding(z_idx, table_zp) if self.spatial_input != "qa" else None
+            qa = F.embedding(z_idx, table_qa)
+            qz_prime = F.embedding(z_idx, table_zp) if self.spatial_input != "qa" else None
         emb = self._decoder_input(None, qz_prime, qa)
         return emb.reshape(b, s, -1), torch.stack([z_idx, a_idx], dim=1).reshape(b, s, 2)
 

@@ -70,7 +70,8 @@ class LFQVAETokenizer(ActionTokenizer):
         with torch.no_grad():
             metrics.update(recon_mse=float(reduce_rows((recon - x).pow(2).mean(-1), w)),
                            usage=float(out.usage), perplexity=float(out.perplexity))
-        return TokenizerOutput(embeddings=out.quantized.reshape(b, s, -1), reconstruction=recon.reshape(b, s, a),
+        return TokenizerOutput(embeddings=out.quantized.reshape(b, s, -1),
+                               reconstruction=recon.reshape(b, s, a),
                                loss=loss, losses=losses, metrics=metrics, codes=out.indices.reshape(b, s, 1))
 
     def encode(self, actions: Tensor, timestamps: Tensor | None = None) -> Tensor:

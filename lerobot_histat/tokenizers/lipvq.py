@@ -27,7 +27,9 @@ class LipVQConfig(VQConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.lipschitz_mode not in LIPSCHITZ_MODES:
-            raise ValueError(f"LipVQConfig.lipschitz_mode={self.lipschitz_mode!r} is not one of {LIPSCHITZ_MODES}")
+            raise ValueError(
+                f"LipVQConfig.lipschitz_mode={self.lipschitz_mode!r} is not one of {LIPSCHITZ_MODES}"
+            )
 
 
 @register_tokenizer("lipvq")
@@ -37,7 +39,8 @@ class LipVQVAETokenizer(FlatVQTokenizer):
 
     def _build_projection(self) -> nn.Module:
         c = self.config
-        return LipschitzMLP([c.encoder_dims[-1], c.latent_dim], final_activation="sigmoid", mode=c.lipschitz_mode)
+        return LipschitzMLP([c.encoder_dims[-1], c.latent_dim], final_activation="sigmoid",
+                            mode=c.lipschitz_mode)
 
     @property
     def f_psi(self) -> LipschitzMLP:

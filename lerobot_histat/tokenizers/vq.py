@@ -86,7 +86,8 @@ class FlatVQTokenizer(ActionTokenizer):
                        "usage": float(out.usage), "perplexity": float(out.perplexity)}
             if "reg" in losses:
                 metrics["lipschitz"] = float(losses["reg"])
-        return TokenizerOutput(embeddings=out.quantized.reshape(b, s, -1), reconstruction=recon.reshape(b, s, a),
+        return TokenizerOutput(embeddings=out.quantized.reshape(b, s, -1),
+                               reconstruction=recon.reshape(b, s, a),
                                loss=loss, losses=losses, metrics=metrics, codes=out.indices.reshape(b, s, 1))
 
     def encode(self, actions: Tensor, timestamps: Tensor | None = None) -> Tensor:
