@@ -265,7 +265,8 @@ class HiSTATTokenizer(ActionTokenizer):
         a_idx = self.quant_a.nearest(qz_prime)
         return qz_prime, a_idx, self.quant_a.lookup(a_idx)
 
-    def encode_with_codes(self, actions: Tensor, timestamps: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def encode_with_codes(self, actions: Tensor, timestamps: Tensor | None = None,
+                          with_codes: bool = True) -> tuple[Tensor, Tensor | None]:
         """Embeddings ``(B, S, embedding_dim)`` and codes ``(B, S, n_levels)`` without loss bookkeeping.
 
         Without autograd (inference) the hierarchy is evaluated through the per-sub-code table of
@@ -289,14 +290,15 @@ class HiSTATTokenizer(ActionTokenizer):
             qa = qz_prime + (self.quant_a.lookup(a_idx) - qz_prime).detach()
         else:
             table_zp, table_a, table_qa = self._code_table()
-            a_idx = table_a[z_idx]
+            a_idx = table_a[z_idx] if with_codes else None
             qa = F.embedding(z_idx, table_qa)
             qz_prime = F.embedding(z_idx, table_zp) if self.spatial_input != "qa" else None
         emb = self._decoder_input(None, qz_prime, qa)
-        return emb.reshape(b, s, -1), torch.stack([z_idx, a_idx], dim=1).reshape(b, s, 2)
+        codes = torch.stack([z_idx, a_idx], dim=1).reshape(b, s, 2) if with_codes else None
+        return emb.reshape(b, s, -1), codes
 
     def encode(self, actions: Tensor, timestamps: Tensor | None = None) -> Tensor:
-        return self.encode_with_codes(actions, timestamps)[0]
+        return self.encode_with_codes(actions, timestamps, with_codes=False)[0]
 
     def decode(self, codes: Tensor) -> Tensor:
         c = self.config
