@@ -279,7 +279,8 @@ def test_histat_trains_on_multiphase_trajectories(synthetic, one_thread):
     print(f"HiST-AT: recon MSE / variance = {ratio:.3f}, metrics = {out.metrics}")
     # The spatial decoder reads Q^A, one of 16 action prototypes per action, so the error is bounded
     # below by 16-centre k-means on the actions: ~0.13x the variance on this data. Measured after 500
-    # steps: 0.21 (seed 0) and 0.21 (seed 1); 0.26 / 0.23 after 300 steps.
+    # steps: 0.199 here; 0.21 / 0.21 with torch seeds 0 / 1 before the fused straight-through op
+    # changed float rounding (0.26 / 0.23 after 300 steps), so the bound leaves seed-noise margin.
     assert ratio < 0.25
     assert out.codes[..., 0].unique().numel() >= 8  # of 64 sub-action codes
     assert out.codes[..., 1].unique().numel() >= 4  # of 16 action codes
@@ -295,3 +296,25 @@ def test_lipvq_trains_on_multiphase_trajectories(synthetic, one_thread):
     print(f"LipVQ-VAE: recon MSE / variance = {ratio:.3f}, metrics = {out.metrics}")
     assert ratio < 0.2
     assert out.codes.unique().numel() >= 64
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_fused_commit_codebook_losses_match_the_stop_gradient_formulas(weighted):
+    from lerobot_histat.tokenizers.quantize import commit_codebook_losses, quantize_with_losses
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(50, 8, dtype=torch.double, generator=g, requires_grad=True)
+    q = torch.randn(50, 8, dtype=torch.double, generator=g, requires_grad=True)
+    w = torch.rand(50, dtype=torch.double, generator=g) if weighted else None
+    w = None if w is None else w / w.sum()
+    commit, codebook = commit_codebook_losses(x, q, w)
+    ref_c, ref_b = ((x - q.detach()) ** 2).sum(-1), ((x.detach() - q) ** 2).sum(-1)
+    ref_c, ref_b = (ref_c.mean(), ref_b.mean()) if w is None else ((ref_c * w).sum(), (ref_b * w).sum())
+    assert torch.allclose(commit, ref_c) and torch.allclose(codebook, ref_b)
+    quantized, commit, codebook = quantize_with_losses(x, q, w)
+    ref_q = x + (q - x).detach()
+    assert torch.equal(quantized, q.detach())
+    probe = torch.randn(50, 8, dtype=torch.double, generator=g)
+    got = torch.autograd.grad((quantized * probe).sum() + 3 * commit + 5 * codebook, [x, q])
+    want = torch.autograd.grad((ref_q * probe).sum() + 3 * ref_c + 5 * ref_b, [x, q])
+    assert all(torch.allclose(a, b) for a, b in zip(got, want))

@@ -44,12 +44,20 @@ def code_statistics(indices: Tensor, n_codes: int, weights: Tensor | None) -> tu
     return share, usage, entropy.exp()
 
 
-class _CommitCodebookLosses(torch.autograd.Function):
-    """``(commit, codebook) = (mean_k w_k ||x_k - sg(q_k)||^2, mean_k w_k ||sg(x_k) - q_k||^2)``.
+class _QuantizeLosses(torch.autograd.Function):
+    """Straight-through output and the two VQ losses of one level in a single pass.
 
-    Both terms have the same value, so it is computed once; the backward routes the commitment
-    gradient only to ``x`` and the codebook gradient only to ``q`` -- exactly the stop-gradients of
-    eqs. 5-6, at one pass over the (N, D) latents instead of four."""
+    Returns ``(quantized, commit, codebook)``:
+
+    - ``quantized`` has the value of ``q`` and passes its gradient to ``x`` unchanged
+      (``x + sg(q - x)``, the straight-through estimator);
+    - ``commit = mean_k w_k ||x_k - sg(q_k)||^2`` (gradient to ``x`` only);
+    - ``codebook = mean_k w_k ||sg(x_k) - q_k||^2`` (gradient to ``q`` only).
+
+    The two losses share one value and one difference tensor, so a level costs one pass over the
+    ``(N, D)`` latents forward and one fused multiply-add per input backward, instead of the five
+    passes the textbook ``detach()`` formulation makes -- with exactly the stop-gradients of eqs. 5-6.
+    """
 
     @staticmethod
     def forward(ctx, x: Tensor, q: Tensor, weights: Tensor | None):
@@ -58,21 +66,27 @@ class _CommitCodebookLosses(torch.autograd.Function):
         val = rows.mean() if weights is None else (rows * weights).sum()
         ctx.save_for_backward(diff, weights)
         ctx.has_weights = weights is not None
-        return val, val.clone()
+        return q.detach().clone(), val, val.clone()
 
     @staticmethod
-    def backward(ctx, g_commit: Tensor, g_codebook: Tensor):
+    def backward(ctx, g_quantized: Tensor, g_commit: Tensor, g_codebook: Tensor):
         diff, weights = ctx.saved_tensors
-        scale = (weights[:, None] if ctx.has_weights else 1.0 / diff.shape[0]) * 2.0
-        base = diff * scale
-        gx = base * g_commit if ctx.needs_input_grad[0] else None
-        gq = base * (-g_codebook) if ctx.needs_input_grad[1] else None
+        # Fold scalars (and per-row weights) first so each input gradient is one (N, D) pass.
+        row = weights[:, None] * 2.0 if ctx.has_weights else 2.0 / diff.shape[0]
+        gx = torch.addcmul(g_quantized, diff, row * g_commit) if ctx.needs_input_grad[0] else None
+        gq = diff * (row * -g_codebook) if ctx.needs_input_grad[1] else None
         return gx, gq, None
 
 
+def quantize_with_losses(x: Tensor, q: Tensor, weights: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+    """``(quantized_st, commit, codebook)``; see :class:`_QuantizeLosses`."""
+    return _QuantizeLosses.apply(x, q, weights)
+
+
 def commit_codebook_losses(x: Tensor, q: Tensor, weights: Tensor | None) -> tuple[Tensor, Tensor]:
-    """See :class:`_CommitCodebookLosses`."""
-    return _CommitCodebookLosses.apply(x, q, weights)
+    """Only the two losses of :func:`quantize_with_losses`."""
+    _, commit, codebook = _QuantizeLosses.apply(x, q, weights)
+    return commit, codebook
 
 
 class VectorQuantizer(nn.Module):
@@ -148,8 +162,7 @@ class VectorQuantizer(nn.Module):
             self._maintain(x, weights)
         indices = self.nearest(x)
         codes = self.lookup(indices)
-        commit, codebook = commit_codebook_losses(x, codes, weights)
-        quantized = x + (codes - x).detach()
+        quantized, commit, codebook = quantize_with_losses(x, codes, weights)
         usage = perplexity = None
         if self.training or with_stats:
             share, usage, perplexity = code_statistics(indices, self.n_codes, weights)
