@@ -15,6 +15,8 @@ What is measured (all on the CPU, ``torch.get_num_threads()`` threads, printed w
    groups and AdamW preset) of icrt_histat for each of the seven tokenizers, on one fixed batch drawn by
    LeRobot's DataLoader from a synthetic state-only LeRobotDataset (the prompt-bank draw is part of the
    step). Tokenizers are timed round-robin so that drift hits all alike; samples/s = batch / median step.
+   The HiST-AT / LipVQ-VAE ratio is paired: the two run back to back in each round (alternating order)
+   and the target uses the median of the per-round ratios.
 
 Targets: (1) <= 5 ms per step with a 100-step prompt; 400-step <= 1.5x the 100-step; (3) HiST-AT step
 <= 1.05x the LipVQ-VAE step.
@@ -61,9 +63,18 @@ def machine_info() -> dict:
                 break
     except OSError:
         pass
+    import subprocess
+
     import lerobot
 
+    try:  # which code was measured (the working tree may also have uncommitted edits: "dirty")
+        repo = Path(__file__).resolve().parents[1]
+        commit = subprocess.run(["git", "-C", str(repo), "describe", "--always", "--dirty"], capture_output=True,
+                                text=True, timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        commit = "unknown"
     return {
+        "git": commit,
         "cpu": cpu,
         "load_average_1_5_15min": list(os.getloadavg()),
         "cpu_count": os.cpu_count(),
@@ -233,11 +244,27 @@ def bench_training(batch_size: int, rounds: int, steps_per_round: int, warmup: i
             for _ in range(warmup):
                 train_step(*setups[tok])
         times: dict[str, list[tuple[float, float]]] = {t: [] for t in TOKENIZERS}
-        for _ in tqdm(range(rounds), desc="training steps (round-robin)", leave=False):
-            for tok in TOKENIZERS:
-                times[tok] += [train_step(*setups[tok]) for _ in range(steps_per_round)]
+        # Paired HiST-AT / LipVQ-VAE measurement: within each round the two run back to back (order
+        # alternating between rounds), so a burst of load from other processes hits both; the target uses
+        # the median of the per-round ratios.
+        pair_ratios: list[tuple[float, float]] = []
+        for r in tqdm(range(rounds), desc="training steps (round-robin)", leave=False):
+            order = list(TOKENIZERS) if r % 2 == 0 else list(reversed(TOKENIZERS))
+            order.remove("lipvq")
+            order.insert(order.index("histat") + (1 if r % 2 == 0 else 0), "lipvq")
+            per_round = {}
+            for tok in order:
+                per_round[tok] = [train_step(*setups[tok]) for _ in range(steps_per_round)]
+                times[tok] += per_round[tok]
+            h, l_ = np.median(per_round["histat"], axis=0), np.median(per_round["lipvq"], axis=0)
+            pair_ratios.append((float(h[0] / l_[0]), float(h[1] / l_[1])))
         prompt_steps = float(setups["histat"][0].forward(setups["histat"][2])[1].get("prompt_steps", float("nan")))
-    out = {"batch_size": batch_size, "prompt_steps": prompt_steps, "per_tokenizer": {}}
+    pr = np.asarray(pair_ratios)
+    out = {"batch_size": batch_size, "prompt_steps": prompt_steps, "rounds": rounds,
+           "steps_per_round": steps_per_round, "per_tokenizer": {},
+           "histat_over_lipvq_paired": {"median": float(np.median(pr[:, 0])),
+                                        "iqr": [float(np.percentile(pr[:, 0], 25)), float(np.percentile(pr[:, 0], 75))],
+                                        "cpu_median": float(np.median(pr[:, 1])), "per_round": pair_ratios}}
     for tok in TOKENIZERS:
         s = summary_ms(times[tok])
         s["samples_per_s"] = batch_size / (s["median_ms"] / 1e3)
@@ -255,7 +282,8 @@ def evaluate_targets(act: dict, icrt: dict, train: dict) -> dict:
     for prefix, suffix in (("", ""), ("cpu_", "_cpu")):
         m = f"{prefix}median_ms"
         r400 = p400[m] / p100[m]
-        rtrain = tok["histat"][m] / tok["lipvq"][m]
+        paired = train["histat_over_lipvq_paired"]
+        rtrain = paired["median"] if prefix == "" else paired["cpu_median"]
         out["select_action_100_prompt_le_5ms"].update({f"value_ms{suffix}": p100[m], f"met{suffix}": p100[m] <= 5.0})
         out["prompt_400_vs_100_le_1.5x"].update({f"ratio{suffix}": r400, f"met{suffix}": r400 <= 1.5})
         out["train_step_histat_vs_lipvq_le_1.05x"].update({f"ratio{suffix}": rtrain, f"met{suffix}": rtrain <= 1.05})
@@ -280,6 +308,9 @@ def print_report(act: dict, icrt: dict, train: dict, targets: dict) -> None:
         print(f"  {t:8s}   {s['median_ms']:13.1f} {s['p90_ms']:7.1f} {s['samples_per_s']:9.1f}"
               f"   {s['median_ms'] / tok['lipvq']['median_ms']:6.3f}x | {s['cpu_median_ms']:13.1f}"
               f"   {s['cpu_median_ms'] / tok['lipvq']['cpu_median_ms']:6.3f}x")
+    pr = train["histat_over_lipvq_paired"]
+    print(f"  HiST-AT / LipVQ-VAE, paired per round: median {pr['median']:.3f}x (IQR {pr['iqr'][0]:.3f}-"
+          f"{pr['iqr'][1]:.3f}, {len(pr['per_round'])} rounds); CPU time {pr['cpu_median']:.3f}x")
     print("\ntargets                                     wall                 CPU time")
     for name, t in targets.items():
         key = "value_ms" if "value_ms" in t else "ratio"
@@ -311,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
 
     act = bench_act(n_steps, repeats)
     icrt = bench_icrt_select((100, 400), n_steps, repeats)
-    train = bench_training(batch_size=8, rounds=2 if args.quick else 5, steps_per_round=2 if args.quick else 3,
+    train = bench_training(batch_size=8, rounds=3 if args.quick else 10, steps_per_round=2 if args.quick else 3,
                            warmup=1 if args.quick else 2)
 
     targets = evaluate_targets(act, icrt, train)
