@@ -509,8 +509,8 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         window = torch.stack(list(self._act_window), dim=1)  # (B, L, A), ending at this action
         t = torch.arange(self._step - L, self._step, device=action.device).clamp(min=0).float()
         ts = (t[None] / (self._prompt_ep_len - 1).clamp(min=1)[:, None]).clamp(max=1.0)
-        tok, _ = self._tokenize(window, ts, torch.zeros(window.shape[:2], dtype=torch.bool, device=action.device), 1)
-        return tok[:, 0]
+        # encode(): embeddings only, no loss/metric/reconstruction bookkeeping (same embeddings as forward).
+        return self.action_proj(self.tokenizer.encode(window, ts)[:, 0])
 
     def _append(self, new: Tensor) -> Tensor:
         """Append new tokens ``(B, k, D)`` (all valid) to the context; returns their decoder outputs."""
@@ -555,7 +555,8 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         Stateful (the context grows): appends the previous action token (the action returned by the last
         ``select_action``, or the first action of the last chunk) and this observation's token.
         """
-        self.eval()
+        if self.training:  # walking ~1000 modules every step costs ~0.25 ms; lerobot-eval is in eval mode already
+            self.eval()
         obs = {k: batch[k] for k in self.obs_encoder.keys if k in batch}
         if len(obs) != len(self.obs_encoder.keys):
             missing = sorted(set(self.obs_encoder.keys) - set(obs))
