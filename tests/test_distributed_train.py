@@ -10,7 +10,9 @@ same ``lerobot.scripts.lerobot_train.main`` the console script calls. Checks:
 - the log says "Effective batch size: 2 x 2 = 4" (two processes, batch 2 each);
 - the checkpoint loads with ``ICRTHistatPolicy.from_pretrained(strict=True)`` plus its processors;
 - both ranks sampled prompts, from RNG streams that differ (same seed, different rank), and the two
-  ranks' prompt draws differ.
+  ranks' prompt draws differ;
+- dead-code re-seeding (each rank draws replacement codes from its own batch) leaves the two ranks'
+  codebooks identical after every maintenance step (rank 0's codebook is broadcast).
 """
 
 from __future__ import annotations
@@ -55,6 +57,21 @@ _LAUNCHER = textwrap.dedent(
 
     pb.PromptBank.__init__, pb.PromptBank.sample = __init__, sample
 
+    from lerobot_histat.tokenizers import quantize as qz
+
+    _maintain = qz.VectorQuantizer._maintain
+
+
+    def _maintain_recorded(self, x, weights):
+        dead_before = int((self.ema_usage >= 0).all() and (self.ema_usage < self.dead_code_threshold
+                                                          / self.n_codes).sum())
+        _maintain(self, x, weights)
+        _write({"event": "codebook", "n_codes": self.n_codes, "dead_before": dead_before,
+                "checksum": float(self.codebook.double().sum())})
+
+
+    qz.VectorQuantizer._maintain = _maintain_recorded
+
     from lerobot.scripts.lerobot_train import main
 
     sys.exit(main())
@@ -86,7 +103,9 @@ def test_torchrun_two_cpu_processes(tmp_path, dataset_root):
     prompt_logs.mkdir()
     out = tmp_path / "train_out"
     cmd = [str(TORCHRUN), "--nproc_per_node", "2", "--master_addr", "127.0.0.1", "--master_port",
-           str(_free_port()), str(launcher), *cli_args(dataset_root, TRAIN_REPO, out, "histat")]
+           str(_free_port()), str(launcher), *cli_args(dataset_root, TRAIN_REPO, out, "histat"),
+           # fast EMA decay: unused codes count as dead after ~2 calls, so re-seeding happens in 3 steps
+           "--policy.tokenizer.ema_decay=0.3"]
     env = subprocess_env(ACCELERATE_USE_CPU="1", OMP_NUM_THREADS="1", HISTAT_PROMPT_LOG_DIR=str(prompt_logs))
     log = run_logged(cmd, tmp_path / "torchrun.log", timeout=600, env=env)
 
@@ -117,3 +136,10 @@ def test_torchrun_two_cpu_processes(tmp_path, dataset_root):
     assert inits[0][0]["seed"] == inits[1][0]["seed"]
     assert inits[0][0]["rng_state"] != inits[1][0]["rng_state"], "both ranks share one prompt RNG stream"
     assert [d["prompt"] for d in draws[0]] != [d["prompt"] for d in draws[1]]
+
+    # --- codebooks: re-seeding from rank-local batches must not make the ranks' codebooks drift -----
+    books = {r: [x for x in recs[r] if x["event"] == "codebook"] for r in recs}
+    assert books[0] and len(books[0]) == len(books[1]), (len(books[0]), len(books[1]))
+    assert sum(x["dead_before"] for x in books[0]) > 0, "no dead code was re-seeded; the check is vacuous"
+    for a, b in zip(books[0], books[1]):
+        assert a["n_codes"] == b["n_codes"] and a["checksum"] == b["checksum"], (a, b)

@@ -147,6 +147,7 @@ class VectorQuantizer(nn.Module):
         if not bool(self.initialized):
             self.codebook.copy_(self._sample_rows(x, weights, self.n_codes))
             self.initialized.fill_(True)
+            self._sync_from_rank0()
             return
         if self.dead_code_threshold > 0 and bool(self.ema_usage[0] >= 0):
             dead = self.ema_usage < self.dead_code_threshold / self.n_codes
@@ -154,6 +155,18 @@ class VectorQuantizer(nn.Module):
                                             self.codebook))
             self.ema_usage.copy_(torch.where(dead, torch.full_like(self.ema_usage, 1.0 / self.n_codes),
                                              self.ema_usage))
+            self._sync_from_rank0()
+
+    @torch.no_grad()
+    def _sync_from_rank0(self) -> None:
+        """In multi-process training each rank re-seeds from its own batch; gradient all-reduce never
+        undoes an in-place edit, so the codebooks would drift apart. Rank 0's codebook and usage win.
+        Every rank reaches this call at the same steps (the branch conditions depend only on state that
+        is identical across ranks), so the collectives match."""
+        if torch.distributed.is_available() and torch.distributed.is_initialized() \
+                and torch.distributed.get_world_size() > 1:
+            torch.distributed.broadcast(self.codebook.data, src=0)
+            torch.distributed.broadcast(self.ema_usage, src=0)
 
     def forward(self, x: Tensor, weights: Tensor | None = None, with_stats: bool = True) -> QuantizerOutput:
         """Quantize rows ``x`` ``(N, dim)``; ``weights`` ``(N,)`` (from ``valid_weights``) average the
