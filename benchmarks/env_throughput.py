@@ -32,6 +32,8 @@ import traceback
 from importlib import metadata
 from pathlib import Path
 
+from _machine import cpu_model  # benchmarks/_machine.py (the script's own folder is on sys.path)
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -43,14 +45,7 @@ TASKS = {"maniskill": "PickCube-v1", "robosuite": "Lift"}
 
 
 def machine_info() -> dict:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model(platform.processor())
     versions = {}
     for pkg in ("lerobot", "mani-skill", "robosuite", "mujoco", "sapien", "torch", "numpy"):
         try:

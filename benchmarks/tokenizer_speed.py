@@ -31,6 +31,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from _machine import cpu_model  # benchmarks/_machine.py (the script's own folder is on sys.path)
+
 import torch
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -129,14 +131,7 @@ def smooth_actions(n_seq: int, length: int, dim: int, seed: int) -> torch.Tensor
 
 
 def machine_info() -> dict[str, object]:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model("unknown")
     return {
         "cpu_model": cpu,
         "cpu_count": os.cpu_count(),
