@@ -65,9 +65,25 @@ info = json.loads((eval_dir / "eval_info.json").read_text())
 overall = info.get("overall", info.get("aggregated", {}))
 sr = overall.get("pc_success")
 n = overall.get("n_episodes")
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate (honest for small n and rates near 0 or 1)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * ((p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
 videos = sorted(str(p) for p in eval_dir.rglob("*.mp4"))
 print("\n=== demo finished in %d s ===" % total)
-print(f"success rate : {sr}% over {n} episodes" if sr is not None else f"eval summary : {overall}")
+if sr is not None and n:
+    lo, hi = wilson(round(sr * n / 100), n)
+    print(f"success rate : {sr:.1f}% over {n} episodes (95% Wilson interval {100 * lo:.1f}-{100 * hi:.1f}%)")
+else:
+    print(f"eval summary : {overall}")
 print(f"checkpoint   : {ckpt}")
 print(f"eval info    : {eval_dir / 'eval_info.json'}")
 print(f"rollout video: {videos[0] if videos else '(none written)'}")
