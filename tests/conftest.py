@@ -9,5 +9,6 @@ os.environ.setdefault("WANDB_MODE", "disabled")
 
 import torch  # noqa: E402
 
-# One thread: tiny models run faster single-threaded, and CI's 2 cores are shared with subprocesses.
+# One intra-op thread for every test: the tensors are tiny, and on a busy 2-core machine a descheduled
+# second OpenMP thread stalls every op (measured: 230 ms vs 4 ms for one MLP training step).
 torch.set_num_threads(1)

@@ -29,17 +29,6 @@ from lerobot_histat.tokenizers.mlp import MLPConfig, MLPTokenizer
 D, S = 7, 16
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These tensors are tiny: a second OpenMP thread only adds synchronisation, and on a busy
-    2-core machine a descheduled partner thread stalls every op (measured: 230 ms vs 4 ms for one
-    MLP training step). Restored afterwards so other test modules keep their setting."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def smooth_episodes(n_ep: int, length: int, seed: int = 0) -> torch.Tensor:
     """Smooth 7-d trajectories ``(n_ep, length, D)``: a few slow sines per dimension."""
     g = torch.Generator().manual_seed(seed)

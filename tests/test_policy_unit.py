@@ -20,17 +20,6 @@ from lerobot_histat.policies.observation_encoder import ObservationShapeError
 from lerobot_histat.tokenizers.base import TokenizerConfig
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """One intra-op thread: on a busy 2-core machine a descheduled partner thread stalls every op
-    (measured here: this module's tests ran about twice as fast with 1 thread as with 2).
-    Restored afterwards so other modules keep their setting."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def state_ds(tmp_path_factory):
     return write_synthetic_dataset(tmp_path_factory.mktemp("pu") / "s", "local/pu_state", n_tasks=3,

@@ -8,17 +8,6 @@ from lerobot_histat.datasets.prompt_bank import PromptBank, PromptBankError, sub
 from lerobot_histat.datasets.synthetic import write_synthetic_dataset
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """One intra-op thread: on a busy 2-core machine a descheduled partner thread stalls every op
-    (measured here: this module's tests ran about twice as fast with 1 thread as with 2).
-    Restored afterwards so other modules keep their setting."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def ds(tmp_path_factory):
     return write_synthetic_dataset(tmp_path_factory.mktemp("pb") / "d", "local/pb", n_tasks=3, episodes_per_task=3,

@@ -24,16 +24,6 @@ SELF_SUPERVISED = {"histat", "lipvq", "vq", "lfq", "mlp"}
 B, S, D = 4, 16, 7
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These tensors are tiny: a second OpenMP thread only adds synchronisation, and on a busy
-    2-core machine a descheduled partner thread stalls every op (measured: 230 ms vs 4 ms for one
-    MLP training step). Restored afterwards so other test modules keep their setting."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 try:
     import lerobot_histat.tokenizers as T
 

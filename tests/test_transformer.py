@@ -8,17 +8,6 @@ import torch
 from lerobot_histat.policies.transformer import CausalDecoder, DecoderConfig, SequenceTooLongError
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """One intra-op thread: on a busy 2-core machine a descheduled partner thread stalls every op
-    (measured here: this module's tests ran about twice as fast with 1 thread as with 2).
-    Restored afterwards so other modules keep their setting."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _model(**kw) -> CausalDecoder:
     torch.manual_seed(0)
     cfg = DecoderConfig(d_model=32, n_layers=2, n_heads=4, dropout=0.0, max_seq_len=64, **kw)

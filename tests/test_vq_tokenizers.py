@@ -260,17 +260,7 @@ def synthetic():
     return windows(multiphase_episodes())
 
 
-@pytest.fixture()
-def one_thread():
-    """The 512-row batches are too small to gain from a second thread, and on a busy 2-core machine
-    OpenMP spin-waiting made these runs 30x slower with two; restore the setting afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-def test_histat_trains_on_multiphase_trajectories(synthetic, one_thread):
+def test_histat_trains_on_multiphase_trajectories(synthetic):
     X, T = synthetic
     torch.manual_seed(0)
     tok = HiSTATTokenizer(HiSTATConfig(codebook_init="batch"))
@@ -287,7 +277,7 @@ def test_histat_trains_on_multiphase_trajectories(synthetic, one_thread):
     assert out.metrics["temp_mse"] < 0.5 * float(T.var())  # beats predicting the mean timestamp
 
 
-def test_lipvq_trains_on_multiphase_trajectories(synthetic, one_thread):
+def test_lipvq_trains_on_multiphase_trajectories(synthetic):
     X, T = synthetic
     torch.manual_seed(0)
     tok = LipVQVAETokenizer(LipVQConfig(codebook_init="batch"))
