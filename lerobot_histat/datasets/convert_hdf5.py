@@ -53,6 +53,7 @@ import numpy as np
 from lerobot.configs import parser
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
+from lerobot_histat.cli.errors import explain_parsing_error
 from lerobot_histat.datasets.features import to_rgb_uint8
 
 logger = logging.getLogger(__name__)
@@ -411,11 +412,7 @@ def main() -> None:
     try:
         convert_cli()
     except draccus.utils.ParsingError as e:
-        causes = [str(e)]
-        while e.__cause__ is not None:
-            e = e.__cause__
-            causes.append(f"{type(e).__name__}: {e}")
-        raise SystemExit("error: " + "\n  caused by ".join(causes)) from None
+        raise SystemExit(explain_parsing_error(e)) from None
     except (HDF5FormatError, FileNotFoundError, FileExistsError) as e:
         raise SystemExit(f"error: {e}") from None
 

@@ -52,6 +52,7 @@ import numpy as np
 from lerobot.configs import parser
 from lerobot.envs.configs import EnvConfig
 
+from lerobot_histat.cli.errors import explain_parsing_error
 from lerobot_histat.datasets import features as ft
 
 logger = logging.getLogger(__name__)
@@ -722,13 +723,7 @@ def main() -> None:
     try:
         record_cli()
     except draccus.utils.ParsingError as e:
-        # draccus hides the env config's own ValueError ("unknown task ...; valid choices ...") behind
-        # "Couldn't instantiate class"; show the root cause, which names the problem and the fix.
-        causes = [str(e)]
-        while e.__cause__ is not None:
-            e = e.__cause__
-            causes.append(f"{type(e).__name__}: {e}")
-        raise SystemExit("error: " + "\n  caused by ".join(causes)) from None
+        raise SystemExit(explain_parsing_error(e)) from None
     except (DatasetMismatchError, ValueError) as e:  # bad input: the message names problem and fix
         logger.debug("bad input", exc_info=True)
         raise SystemExit(f"error: {e}") from None
