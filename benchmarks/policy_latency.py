@@ -225,7 +225,8 @@ def train_step(policy, optimizer, batch, clip: float) -> tuple[float, float]:
 
 
 def bench_training(batch_size: int, rounds: int, steps_per_round: int, warmup: int) -> dict:
-    from lerobot_histat.datasets.synthetic import write_synthetic_dataset
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from synthetic_data import write_synthetic_dataset
 
     repo_id = "local/bench_policy_latency"
     with tempfile.TemporaryDirectory() as tmp:

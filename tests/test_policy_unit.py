@@ -14,7 +14,7 @@ from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot_histat.datasets.prompt_bank import PromptBank, PromptBankError
-from lerobot_histat.datasets.synthetic import write_synthetic_dataset
+from synthetic_data import write_synthetic_dataset
 from lerobot_histat.policies.icrt_histat import ICRTHistatConfig, ICRTHistatPolicy
 from lerobot_histat.policies.observation_encoder import ObservationShapeError
 from lerobot_histat.tokenizers.base import TokenizerConfig

@@ -1,6 +1,5 @@
-"""Dataset helpers: synthetic multi-task datasets (``synthetic``), the in-context prompt bank
-(``prompt_bank``), recording and conversion tools (``record``, ``convert_hdf5``).
+"""Demonstration data: recording with the scripted experts (``record``), conversion of HDF5 files
+(``convert_hdf5``), and the prompt demonstrations the in-context policy reads (``prompts``).
 
-Kept import-light on purpose: import the submodule you need, e.g.
-``from lerobot_histat.datasets.synthetic import write_synthetic_dataset``.
+Kept import-light on purpose: import the submodule you need.
 """

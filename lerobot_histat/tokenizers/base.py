@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import draccus
 import torch
@@ -35,9 +36,19 @@ class TokenizerConfig(draccus.ChoiceRegistry, abc.ABC):
     # Length of the action sequences the tokenizer is trained on (the paper's S).
     seq_len: int = 16
 
+    #: True for tokenizers whose embeddings only the policy loss can train (their own loss, if any,
+    #: trains at most a probe decoder): ICRT's MLP encoder, binning, FAST. The policy never detaches them.
+    trained_by_policy: ClassVar[bool] = False
+
     @property
     def type(self) -> str:
         return self.get_choice_name(self.__class__)
+
+    @property
+    def min_seq_len(self) -> int:
+        """Shortest action sequence the tokenizer accepts: 1 for per-action tokenizers, the chunk length
+        for tokenizers that embed whole chunks (FAST). Read by policies without building the tokenizer."""
+        return 1
 
 
 @dataclass

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import Tensor, nn
@@ -38,6 +39,7 @@ MIN_RANGE = 1e-6
 class BinningConfig(TokenizerConfig):
     n_bins: int = 256
     embed_dim: int = 208
+    trained_by_policy: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
         if self.n_bins < 2:

@@ -44,6 +44,7 @@ import itertools
 import logging
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import scipy.fft
@@ -80,6 +81,12 @@ class FASTConfig(TokenizerConfig):
     # A pair must occur at least this often to become a merge.
     min_frequency: int = 2
     seed: int = 0
+
+    trained_by_policy: ClassVar[bool] = True
+
+    @property
+    def min_seq_len(self) -> int:
+        return self.seq_len
 
     @property
     def coeff_max(self) -> int:

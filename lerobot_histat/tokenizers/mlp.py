@@ -14,6 +14,7 @@ gradient the policy sends back through ``embeddings``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import Tensor, nn
@@ -25,6 +26,7 @@ from lerobot_histat.tokenizers.layers import build_mlp, reduce_rows, valid_weigh
 
 @dataclass
 class MLPConfig(TokenizerConfig):
+    trained_by_policy: ClassVar[bool] = True
     # Width of the per-action embedding (208 = HiST-AT's latent size, so the policy's projection
     # into the transformer has the same shape for every tokenizer).
     embed_dim: int = 208

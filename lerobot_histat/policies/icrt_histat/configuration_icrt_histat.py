@@ -20,8 +20,6 @@ logger = logging.getLogger(__name__)
 OBS_STATE = "observation.state"
 OBS_ENV_STATE = "observation.environment_state"
 ACTION = "action"
-# Tokenizers whose embeddings only the policy loss trains (their own loss trains at most a decoder).
-POLICY_TRAINED_TOKENIZERS = ("mlp", "bin", "fast")
 
 
 def _default_tokenizer() -> TokenizerConfig:
@@ -183,7 +181,7 @@ class ICRTHistatConfig(PreTrainedConfig):
                 f"a training sequence has up to 2 * (max_prompt_steps + n_query_steps) = {need} tokens but "
                 f"max_seq_len={self.max_seq_len}; raise --policy.max_seq_len or lower --policy.max_prompt_steps"
             )
-        if self.tokenizer.type in POLICY_TRAINED_TOKENIZERS and self.detach_action_tokens:
+        if self.tokenizer.trained_by_policy and self.detach_action_tokens:
             # Their embeddings are learned by the policy loss only; detaching would freeze them at init.
             logger.info("tokenizer %r has no loss that trains its embeddings: detach_action_tokens set to False",
                         self.tokenizer.type)
@@ -241,13 +239,7 @@ class ICRTHistatConfig(PreTrainedConfig):
     def action_token_history(self) -> int:
         """L - 1: past actions an action token needs besides its own (tokenizers with ``min_seq_len = L``
         embed whole chunks; the policy gives step t the chunk ENDING at t). 0 for per-action tokenizers."""
-        from lerobot_histat.tokenizers.base import make_tokenizer
-
-        key = repr(self.tokenizer)
-        if getattr(self, "_history_key", None) != key:
-            self._history = int(getattr(make_tokenizer(self.tokenizer), "min_seq_len", 1)) - 1
-            self._history_key = key
-        return self._history
+        return self.tokenizer.min_seq_len - 1
 
     @property
     def observation_delta_indices(self) -> list[int]:
