@@ -34,7 +34,7 @@ _LAUNCHER = textwrap.dedent(
     from lerobot_histat.datasets import prompt_bank as pb
 
     _LOG = os.path.join(os.environ["HISTAT_PROMPT_LOG_DIR"], f"rank{os.environ.get('RANK', '0')}.jsonl")
-    _init, _sample = pb.PromptBank.__init__, pb.PromptBank.sample
+    _init, _sample = pb.PromptBank.__init__, pb.PromptBank.sample_shared
 
 
     def _write(rec):
@@ -48,14 +48,14 @@ _LAUNCHER = textwrap.dedent(
                 "rng_state": str(self.rng.bit_generator.state["state"])})
 
 
-    def sample(self, query_episodes, task_indices):
-        out = _sample(self, query_episodes, task_indices)
-        _write({"event": "sample", "rank": int(self.rank), "query": query_episodes.tolist(),
-                "prompt": out[1]})
-        return out
+    def sample_shared(self, query_episodes, task_indices, queries_per_prompt):
+        episodes, index = _sample(self, query_episodes, task_indices, queries_per_prompt)
+        _write({"event": "sample", "rank": int(self.rank), "query": [int(q) for q in query_episodes],
+                "prompt": [int(episodes[i]) for i in index]})
+        return episodes, index
 
 
-    pb.PromptBank.__init__, pb.PromptBank.sample = __init__, sample
+    pb.PromptBank.__init__, pb.PromptBank.sample_shared = __init__, sample_shared
 
     from lerobot_histat.tokenizers import quantize as qz
 

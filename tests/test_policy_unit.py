@@ -1,4 +1,4 @@
-"""Unit tests of the icrt_histat policy: loss masking, KV-cache inference, long rollouts, errors."""
+"""Unit tests of the icrt_histat policy: loss masking, the data path, rollouts vs training windows, errors."""
 
 from __future__ import annotations
 
@@ -13,11 +13,18 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
-from lerobot_histat.datasets.prompt_bank import PromptBank, PromptBankError
-from synthetic_data import write_synthetic_dataset
-from lerobot_histat.policies.icrt_histat import ICRTHistatConfig, ICRTHistatPolicy
+from lerobot_histat.datasets.prompt_bank import PromptBank, PromptBankError, PromptEpisode
+from lerobot_histat.policies.icrt_histat import (
+    ICRTHistatConfig,
+    ICRTHistatPolicy,
+    ObservationMismatchError,
+    find_context_step,
+    use_prompts,
+)
+from lerobot_histat.policies.icrt_histat.modeling_icrt_histat import interleave
 from lerobot_histat.policies.observation_encoder import ObservationShapeError
 from lerobot_histat.tokenizers.base import TokenizerConfig
+from synthetic_data import write_synthetic_dataset
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +45,7 @@ def _cfg(tok: str = "histat", **kw) -> ICRTHistatConfig:
     base = dict(device="cpu", n_query_steps=4, chunk_size=3, max_prompt_steps=6, max_seq_len=32, d_model=32,
                 n_layers=2, n_heads=2, dropout=0.0, state_hidden_dim=32, image_feature_dim=16,
                 action_proj_hidden_dim=32, head_hidden_dim=32, temporal_ensemble_coeff=None,
-                tokenizer=TokenizerConfig.get_choice_class(tok)())
+                queries_per_prompt=2, tokenizer=TokenizerConfig.get_choice_class(tok)())
     if tok == "fast":
         base["tokenizer"] = TokenizerConfig.get_choice_class("fast")(seq_len=3, vocab_size=300)
     base.update(kw)
@@ -59,37 +66,80 @@ def _batch(ds, cfg, pre, n=3, seed=0):
     return pre(torch.utils.data.default_collate([wds[i] for i in idx]))
 
 
+def _normalised_actions(pre, ds, rows):
+    """Dataset actions of ``rows`` normalised by the pre-processor (it needs their observations too)."""
+    cols = ds.hf_dataset.with_format("torch")[list(rows)]
+    raw = {k: cols[k] for k in ("observation.state", "observation.environment_state", "action") if k in cols}
+    return pre(raw)["action"]
+
+
 def _obs(frame, pre):
-    obs = {k: v for k, v in frame.items() if k.startswith("observation.") and not k.endswith("_is_pad")}
-    obs["task"] = frame["task"]
+    obs = {k: v[None] for k, v in frame.items() if k.startswith("observation.") and not k.endswith("_is_pad")}
+    obs["task"] = [frame["task"]]
     return pre(obs)
 
 
 def test_prompt_and_action_positions_get_no_loss(state_ds):
     cfg = _cfg()
     policy, pre, _ = _policy(state_ds, cfg)
-    batch = _batch(state_ds, cfg, pre)
-    grabbed = {}
+    batch = _batch(state_ds, cfg, pre, n=4)
+    outputs = []
 
     def keep_grad(_mod, _inp, out):
         out.retain_grad()
-        grabbed["h"] = out
+        outputs.append(out)
 
-    hook = policy.decoder.register_forward_hook(keep_grad)
+    hook = policy.model.decoder.register_forward_hook(keep_grad)
     loss, info = policy.forward(batch)
     hook.remove()
     loss.backward()
-    g = grabbed["h"].grad.abs().sum(-1)  # (B, T)
-    P = policy._last_layout["prompt_len"]
-    assert P == 2 * cfg.max_prompt_steps
-    assert torch.all(g[:, :P] == 0), "prompt positions received loss gradient"
-    assert torch.all(g[:, P + 1 :: 2] == 0), "query action positions received loss gradient"
-    assert torch.all(g[:, P::2].sum(1) > 0), "query observation positions got no gradient"
+    prompt_out, query_out = outputs  # the shared prompt is encoded once, then the queries read its cache
+    assert prompt_out.shape[0] == batch["prompt.action"].shape[0] < query_out.shape[0] == 4
+    assert prompt_out.grad is None or torch.all(prompt_out.grad == 0), "prompt positions received loss gradient"
+    g = query_out.grad.abs().sum(-1)  # (B, 2N - 1): o_1, a_1, ..., o_N
+    assert g.shape[1] == 2 * cfg.n_query_steps - 1
+    assert torch.all(g[:, 1::2] == 0), "query action positions received loss gradient"
+    assert torch.all(g[:, -1] > 0), "the last query observation (never padded) got no gradient"
+    # The prompt is read: its tokens get gradient through the queries' attention.
+    assert policy.model.obs_encoder.fuse[0].weight.grad.abs().sum() > 0
     # Every named tokenizer loss/metric reaches the logged dict.
-    names = set(policy.tokenizer(batch["action"][:, :4], None if cfg.tokenizer.type != "histat" else
-                                 torch.rand(batch["action"].shape[0], 4)).losses)
+    names = set(policy.model.tokenizer(batch["action"][:, :4], torch.rand(batch["action"].shape[0], 4)).losses)
     assert {f"tok_{n}" for n in names} <= set(info) and {"l1_loss", "tokenizer_loss"} <= set(info)
     assert all(isinstance(v, float) for v in info.values())
+
+
+def test_training_batch_data_path(state_ds):
+    """The pre-processor adds shared prompts of the same task (never the query's own episode), the
+    episode progress of every action, and normalises the prompt like the query."""
+    cfg = _cfg(queries_per_prompt=3)
+    policy, pre, _ = _policy(state_ds, cfg)
+    wds = LeRobotDataset(state_ds.repo_id, root=state_ds.root,
+                         delta_timestamps=resolve_delta_timestamps(cfg, state_ds.meta))
+    raw = torch.utils.data.default_collate([wds[i] for i in range(0, len(wds), 5)])
+    batch = pre(raw)
+    B, G = len(raw["index"]), batch["prompt.action"].shape[0]
+    assert G < B  # shared
+    idx = batch["prompt_index"]
+    assert torch.equal(batch["prompt.task_index"][idx], raw["task_index"])
+    assert not torch.any(batch["prompt.episode_index"][idx] == raw["episode_index"])
+    # Action timestamps: frame / (episode length - 1) for every offset of the window, clamped to the episode.
+    meta = state_ds.meta.episodes
+    length = torch.tensor([meta["length"][int(e)] for e in raw["episode_index"]])
+    frame = raw["index"] - torch.tensor([meta["dataset_from_index"][int(e)] for e in raw["episode_index"]])
+    f = (frame[:, None] + torch.tensor(cfg.action_delta_indices)[None]).clamp(min=0)
+    f = torch.minimum(f, (length - 1)[:, None])
+    torch.testing.assert_close(batch["action_timestamps"], f.float() / (length - 1)[:, None].float())
+    # The prompt of query 0 is the dataset episode's frames, normalised exactly as the query is.
+    keys = ["observation.state", "observation.environment_state"]
+    bank = PromptBank(LeRobotDataset(state_ds.repo_id, root=state_ds.root), keys, [],
+                      max_prompt_steps=cfg.max_prompt_steps, seed=0, rank=0)
+    ep = bank.get_episode(int(batch["prompt.episode_index"][idx[0]]))
+    raw_frames = {k: ep.data[k][None] for k in [*keys, "action"]}
+    plain = pre(raw_frames)
+    n = ep.n_steps
+    torch.testing.assert_close(batch["prompt.observation.state"][idx[0], :n], plain["observation.state"][0])
+    torch.testing.assert_close(batch["prompt.action"][idx[0], :n], plain["action"][0])
+    assert not torch.allclose(batch["prompt.action"][idx[0], :n], ep.data["action"])  # really normalised
 
 
 def test_optim_groups_and_bc_baseline(state_ds):
@@ -98,14 +148,18 @@ def test_optim_groups_and_bc_baseline(state_ds):
     assert not _cfg("mlp").detach_action_tokens and not _cfg("fast").detach_action_tokens
     cfg = _cfg(use_prompt=False)
     policy, pre, _ = _policy(state_ds, cfg)
-    groups = policy.get_optim_params()
-    assert groups[1]["lr"] == cfg.tokenizer_lr and groups[1]["weight_decay"] == cfg.tokenizer_weight_decay
-    n_tok = sum(p.numel() for p in groups[1]["params"])
-    assert n_tok == sum(p.numel() for p in policy.tokenizer.parameters() if p.requires_grad) > 0
+    decay, no_decay, tok = policy.get_optim_params()
+    assert tok["lr"] == cfg.tokenizer_lr and tok["weight_decay"] == cfg.tokenizer_weight_decay
+    assert no_decay["weight_decay"] == 0.0 and all(p.ndim == 1 for p in no_decay["params"])
+    norms = {id(p) for n, p in policy.named_parameters() if "norm" in n}
+    assert norms and norms <= {id(p) for p in no_decay["params"]}  # no weight decay on norm weights
+    n_tok = sum(p.numel() for p in tok["params"])
+    assert n_tok == sum(p.numel() for p in policy.model.tokenizer.parameters() if p.requires_grad) > 0
+    groups = [decay, no_decay, tok]
     assert sum(p.numel() for g in groups for p in g["params"]) == sum(
         p.numel() for p in policy.parameters() if p.requires_grad)
     opt = cfg.get_optimizer_preset().build(groups)
-    assert [g["lr"] for g in opt.param_groups] == [cfg.optimizer_lr, cfg.tokenizer_lr]
+    assert [g["lr"] for g in opt.param_groups] == [cfg.optimizer_lr, cfg.optimizer_lr, cfg.tokenizer_lr]
     # LeRobot's scheduler scales each group's own lr: the tokenizer keeps its ratio to the policy lr.
     cfg.use_scheduler = True
     sched = cfg.get_scheduler_preset().build(opt, num_training_steps=100)
@@ -113,84 +167,102 @@ def test_optim_groups_and_bc_baseline(state_ds):
         opt.step()
         sched.step()
     lrs = [g["lr"] for g in opt.param_groups]
-    assert 0 < lrs[0] < cfg.optimizer_lr and lrs[1] / lrs[0] == pytest.approx(cfg.tokenizer_lr / cfg.optimizer_lr)
+    assert 0 < lrs[0] < cfg.optimizer_lr and lrs[2] / lrs[0] == pytest.approx(cfg.tokenizer_lr / cfg.optimizer_lr)
     cfg.use_scheduler = False
     opt = cfg.get_optimizer_preset().build(groups)
-    loss, info = policy.forward(_batch(state_ds, cfg, pre))
+    batch = _batch(state_ds, cfg, pre)
+    assert not any(k.startswith("prompt") for k in batch)  # BC-Transformer: no prompt in the data path
+    loss, info = policy.forward(batch)
     assert info["prompt_steps"] == 0.0 and torch.isfinite(loss)
     loss.backward()
     opt.step()
 
 
+def _rollout(policy, pre, frames, starts):
+    """select_action over frames; returns (actions, per-step (kept steps, chunk recomputed statelessly))."""
+    policy.reset()
+    obs_seq, actions, checks = [], [], []
+    for t, f in enumerate(frames):
+        obs = _obs(f, pre)
+        a = policy.select_action(obs)
+        obs_seq.append(obs)
+        actions.append(a)
+        steps = policy.context.steps
+        assert steps == min(t + 1, starts[t])
+        window = {k: torch.stack([o[k] for o in obs_seq[t + 1 - steps:]], 1)
+                  for k in obs if k.startswith("observation.")}
+        batch = {**{k: v for k, v in obs.items() if not k.startswith("observation.")}, **window}
+        if steps > 1:
+            batch["action"] = torch.stack(actions[t + 1 - steps: t], 1)
+        checks.append(policy.predict_action_chunk(batch)[:, 0])
+    return torch.cat(actions), torch.cat(checks)
+
+
 @pytest.mark.parametrize("tok", ["histat", "fast"])
-def test_kv_cache_select_action_equals_full_recompute(state_ds, tok):
-    """Step-by-step select_action (KV cache) == one full decoder pass over prompt + query built like training."""
-    cfg = _cfg(tok, max_seq_len=64)
+def test_rollout_context_matches_training_windows(state_ds, tok):
+    """Step-by-step select_action (KV cache, sliding window of n_query_steps) == a full recomputation of the
+    same window as training builds it (prompt + the last steps), at every step -- also after the window
+    slid. The history then never exceeds what training windows hold."""
+    cfg = _cfg(tok, n_query_steps=4)
     policy, pre, _ = _policy(state_ds, cfg)
-    assert policy.tokenizer.is_fitted
+    assert policy.model.tokenizer.is_fitted
     policy.eval()
     frames = LeRobotDataset(state_ds.repo_id, root=state_ds.root)
-    start = PromptBank(frames, [], [], seed=0, rank=0).episode_from[1]
-    policy.reset()
-    obs_list, actions, chunks = [], [], []
-    for t in range(5):
-        obs = _obs(frames[start + t], pre)
-        a = policy.select_action(obs)
-        obs_list.append(obs)
-        actions.append(a)
-        chunks.append(policy.head(policy._last_out))
-        torch.testing.assert_close(policy._last_out, policy.recompute_last_output(), atol=1e-5, rtol=0)
+    start = int(state_ds.meta.episodes["dataset_from_index"][1])
+    n = 9
+    # Window rule (RolloutContext): grows to 4 steps, then drops the oldest 2 before the next step.
+    kept = [1, 2, 3, 4, 3, 4, 3, 4, 3]
+    actions, recomputed = _rollout(policy, pre, [frames[start + t] for t in range(n)], kept)
+    if tok == "histat":  # per-action tokens: the stateless path rebuilds exactly the same tokens
+        torch.testing.assert_close(actions, recomputed, atol=1e-5, rtol=0)
+    else:  # chunk tokens: exact until a window cut hides actions older than the window
+        torch.testing.assert_close(actions[:4], recomputed[:4], atol=1e-5, rtol=0)
+    assert policy.context.query.shape[1] <= 2 * cfg.n_query_steps - 1
 
-    # Independent full recomputation with the training-path building blocks.
-    bank = policy._inference_bank()
-    prompt = bank.get_episode(bank.episodes_of_task(bank.task_index(obs_list[0]["task"][0]))[0])
-    p = policy.normalize(PromptBank.collate([prompt]))
+
+def test_rollout_equals_training_forward_on_the_same_window(state_ds):
+    """What a rollout computes at frame t (stateless path, same prompt, the dataset's own actions) equals
+    forward()'s prediction for the training window that ends at t (its leading pad masked)."""
+    cfg = _cfg(n_query_steps=4, queries_per_prompt=1)
+    policy, pre, _ = _policy(state_ds, cfg)
+    policy.eval()
+    frames = LeRobotDataset(state_ds.repo_id, root=state_ds.root)
+    start = int(state_ds.meta.episodes["dataset_from_index"][2])
+    wds = LeRobotDataset(state_ds.repo_id, root=state_ds.root,
+                         delta_timestamps=resolve_delta_timestamps(cfg, state_ds.meta))
+    batch = pre(torch.utils.data.default_collate([wds[start + 2]]))  # window: pad, frames 0, 1, 2
+    assert batch["observation.state_is_pad"][0].tolist() == [True, False, False, False]
+    outputs = []
+    hook = policy.model.head.register_forward_hook(lambda _m, _i, out: outputs.append(out))
     with torch.no_grad():
-        p_obs, p_act, p_valid, _ = policy._prompt_tokens(p)
-        q_obs = policy.obs_encoder({k: torch.stack([o[k] for o in obs_list], 1) for k in policy.obs_encoder.keys})
-        A = torch.stack(actions, 1)  # executed actions a_0..a_4
-        L = policy._chunk_len
-        steps = torch.arange(-(L - 1), A.shape[1]).clamp(min=0).float()
-        ts = (steps / (prompt.episode_length - 1)).clamp(max=1)[None]
-        q_act, _ = policy._tokenize(policy._with_history(A), ts, torch.zeros_like(ts, dtype=torch.bool), A.shape[1])
-        x = torch.cat([policy._interleave(p_obs, p_act), policy._interleave(q_obs, q_act)[:, :-1]], 1)
-        valid = torch.ones(x.shape[:2], dtype=torch.bool)
-        h = policy.decoder(x, policy._positions(valid), valid)
-        P = p_obs.shape[1] * 2
-        full_chunks = policy.head(h[:, P::2])
-    torch.testing.assert_close(torch.stack(chunks, 1)[0], full_chunks[0], atol=1e-5, rtol=0)
+        policy.forward(batch)
+    hook.remove()
+    trained = outputs[0].unflatten(-1, (cfg.chunk_size, -1))[0, -1]  # (C, A) at the window's last step
+    # The same prompt episode, as an inference library of one.
+    use_prompts(pre, dataset=frames, episodes=[int(batch["prompt.episode_index"][batch["prompt_index"][0]])])
+    steps = [pre({k: v[None] for k, v in frames[start + s].items() if k.startswith("observation.")}
+                 | {"task": [frames[start]["task"]]}) for s in range(3)]
+    window = {k: torch.stack([o[k][0] for o in steps])[None] for k in ("observation.state",
+                                                                        "observation.environment_state")}
+    actions = _normalised_actions(pre, state_ds, range(start, start + 2))[None]
+    live = policy.predict_action_chunk({**steps[-1], **window, "action": actions})[0]
+    torch.testing.assert_close(live, trained, atol=1e-5, rtol=0)
 
 
-def test_long_rollout_drops_oldest_query_steps_keeps_prompt(state_ds):
-    cfg = _cfg(max_seq_len=2 * (6 + 4) + 2)  # room for the prompt + 5 query steps
+def test_long_rollout_keeps_prompt_and_bounded_window(state_ds):
+    cfg = _cfg(n_query_steps=3)
     policy, pre, _ = _policy(state_ds, cfg)
     frames = LeRobotDataset(state_ds.repo_id, root=state_ds.root)
     policy.reset()
-    prompt_x = None
+    prompt_k = None
     for t in range(14):
         policy.select_action(_obs(frames[t], pre))
-        if prompt_x is None:
-            P = policy._hist["prompt_len"]
-            prompt_x = policy._hist["x"][:, :P].clone()
-        assert policy._hist["x"].shape[1] <= cfg.max_seq_len
-        assert policy._cache.length == policy._hist["x"].shape[1]
-        torch.testing.assert_close(policy._last_out, policy.recompute_last_output(), atol=1e-5, rtol=0)
-    assert torch.equal(policy._hist["x"][:, :P], prompt_x)
-    assert policy._step == 14 and policy._hist["x"].shape[1] < P + 2 * 14 - 1  # something was dropped
-
-
-def test_prompt_normalisation_matches_preprocessor(state_ds):
-    cfg = _cfg(normalization_mapping={"STATE": "MIN_MAX", "ENV": "MEAN_STD", "ACTION": "MEAN_STD",
-                                      "VISUAL": "MEAN_STD"})
-    policy, pre, _ = _policy(state_ds, cfg)
-    frames = LeRobotDataset(state_ds.repo_id, root=state_ds.root)
-    raw = frames[7]
-    via_pre = pre({k: raw[k][None] for k in ("observation.state", "observation.environment_state", "action")})
-    via_policy = policy.normalize({k: raw[k][None] for k in ("observation.state", "observation.environment_state",
-                                                             "action")})
-    for k in ("observation.state", "observation.environment_state", "action"):
-        torch.testing.assert_close(via_policy[k], via_pre[k], atol=1e-6, rtol=0)
-    assert float(via_policy["observation.state"].abs().max()) <= 1.0 + 1e-6  # MIN_MAX really applied
+        ctx = policy.context
+        P = ctx.cache.length - ctx.query.shape[1]
+        if prompt_k is None:
+            prompt_k = ctx.cache.k[0][:, :, :P].clone()
+        assert ctx.query.shape[1] <= 2 * cfg.n_query_steps - 1 and ctx.steps <= cfg.n_query_steps
+        torch.testing.assert_close(ctx.cache.k[0][:, :, :P], prompt_k)  # the prompt is never re-encoded
 
 
 def test_batch_of_envs_with_different_tasks(state_ds):
@@ -199,14 +271,14 @@ def test_batch_of_envs_with_different_tasks(state_ds):
     frames = LeRobotDataset(state_ds.repo_id, root=state_ds.root)
     obs = [_obs(frames[i], pre) for i in (0, 20, 40)]
     batch = {k: torch.cat([o[k] for o in obs]) for k in obs[0] if k.startswith("observation.")}
+    batch.update({k: v for k, v in obs[0].items() if k.startswith("prompt.")})
     batch["task"] = [o["task"][0] for o in obs]
     assert len(set(batch["task"])) > 1
     policy.reset()
     a = policy.select_action(batch)
     assert a.shape == (3, 3)
-    prompts = policy._choose_prompts(batch, 3)
-    bank = policy._inference_bank()
-    assert [bank.task_text[p.task_index] for p in prompts] == batch["task"]
+    rows = policy.choose_prompts(batch, 3)
+    assert [batch["prompt.task"][r] for r in rows] == batch["task"]
 
 
 def test_bad_inputs_raise_clear_errors(state_ds, cam_ds):
@@ -215,7 +287,7 @@ def test_bad_inputs_raise_clear_errors(state_ds, cam_ds):
     cfg.input_features = {"observation.state": PolicyFeature(FeatureType.STATE, (9,))}
     with pytest.raises(ValueError, match=r"observation.state.*\(5,\).*\(9,\)"):
         make_policy(cfg, ds_meta=state_ds.meta)
-    # Prompt dataset without an episode for the requested task.
+    # A task the prompt library does not hold.
     policy, pre, _ = _policy(state_ds, _cfg())
     frames = LeRobotDataset(state_ds.repo_id, root=state_ds.root)
     obs = _obs(frames[0], pre)
@@ -226,10 +298,22 @@ def test_bad_inputs_raise_clear_errors(state_ds, cam_ds):
     # Too long a training sequence for max_seq_len.
     with pytest.raises(ValueError, match="max_seq_len"):
         _cfg(max_prompt_steps=100, max_seq_len=64)
-    # An image of the wrong size.
+    # Observations of another env: the pre-processor names the feature, both shapes and the fix.
+    raw = {k: v[None] for k, v in frames[0].items() if k.startswith("observation.")}
+    with pytest.raises(ObservationMismatchError, match=r"observation.state.*\(7,\).*\(5,\).*env"):
+        pre({**raw, "observation.state": torch.zeros(1, 7), "task": [frames[0]["task"]]})
+    with pytest.raises(ObservationMismatchError, match=r"observation.environment_state.*trained on"):
+        pre({"observation.state": raw["observation.state"], "task": [frames[0]["task"]]})
+    with pytest.raises(ObservationMismatchError, match=r"observation.images.wrist.*never saw"):
+        pre({**raw, "observation.images.wrist": torch.zeros(1, 3, 8, 8), "task": [frames[0]["task"]]})
+    # An image of the wrong size: caught before normalisation, and by the policy for a hand-made batch.
     cfg = _cfg(max_prompt_steps=3, n_query_steps=2, chunk_size=2)
     policy, pre, _ = _policy(cam_ds, cfg)
     cam_frames = LeRobotDataset(cam_ds.repo_id, root=cam_ds.root)
+    raw = {k: v[None] for k, v in cam_frames[0].items() if k.startswith("observation.")}
+    raw["observation.images.front"] = torch.zeros(1, 3, 20, 20)
+    with pytest.raises(ObservationMismatchError, match=r"observation.images.front.*\(3, 20, 20\).*\(3, 16, 16\)"):
+        pre({**raw, "task": [cam_frames[0]["task"]]})
     obs = _obs(cam_frames[0], pre)
     obs["observation.images.front"] = torch.zeros(1, 3, 20, 20)
     policy.reset()
@@ -238,65 +322,89 @@ def test_bad_inputs_raise_clear_errors(state_ds, cam_ds):
     # The camera path itself works (training step with prompt images).
     loss, _ = policy.forward(_batch(cam_ds, cfg, pre, n=2))
     assert torch.isfinite(loss)
+    # A batch that skipped the pre-processor: the error says what is missing.
+    with pytest.raises(ValueError, match="pre-processor"):
+        policy.forward({k: v for k, v in _batch(cam_ds, cfg, pre, n=2).items() if not k.startswith("prompt")})
 
 
-def test_save_load_roundtrip_keeps_stats_fit_and_prompt_source(state_ds, tmp_path):
+def test_save_load_roundtrip_keeps_fit_and_prompt_library(state_ds, tmp_path):
     cfg = _cfg("bin")
-    policy, pre, _ = _policy(state_ds, cfg)
-    assert policy.tokenizer.is_fitted
-    # Fitted on NORMALISED actions (MEAN_STD): bin range is a few std around 0, not the raw range.
-    raw = torch.from_numpy(np.stack(state_ds.hf_dataset.with_format("numpy")["action"]))
-    norm = policy.normalize({"action": raw})["action"]
-    torch.testing.assert_close(policy.tokenizer.action_min, norm.min(0).values, atol=1e-4, rtol=0)
+    policy, pre, post = _policy(state_ds, cfg)
+    tok = policy.model.tokenizer
+    assert tok.is_fitted
+    # Fitted on NORMALISED actions (as the pre-processor gives them): bin range is a few std around 0.
+    norm = _normalised_actions(pre, state_ds, range(len(state_ds)))
+    torch.testing.assert_close(tok.action_min, norm.min(0).values, atol=1e-4, rtol=0)
+    assert not any(k.startswith("stats_") for k in policy.state_dict())  # statistics live in the processors
     policy.save_pretrained(tmp_path / "ckpt")
+    pre.save_pretrained(tmp_path / "ckpt")
+    post.save_pretrained(tmp_path / "ckpt")
     loaded = ICRTHistatPolicy.from_pretrained(tmp_path / "ckpt")
     assert loaded.config.prompt_dataset_repo_id == state_ds.repo_id
-    assert loaded.config.prompt_dataset_root == str(Path(state_ds.root).resolve())
-    assert loaded.tokenizer.is_fitted
+    assert loaded.model.tokenizer.is_fitted
+    pre2, post2 = make_pre_post_processors(loaded.config, pretrained_path=str(tmp_path / "ckpt"))
     frames = LeRobotDataset(state_ds.repo_id, root=state_ds.root)
+    # The checkpoint carries its prompts: it evaluates with the training dataset gone.
+    find_context_step(pre2).root = str(tmp_path / "nowhere")
     acts = []
-    for p in (policy, loaded):
+    for p, pp in ((policy, pre), (loaded, pre2)):
         p.reset()
-        acts.append(torch.stack([p.select_action(_obs(frames[t], pre)) for t in range(3)]))
+        acts.append(torch.stack([p.select_action(_obs(frames[t], pp)) for t in range(3)]))
     torch.testing.assert_close(acts[0], acts[1], atol=1e-6, rtol=0)
 
 
-def test_set_prompt_and_chunk_queue(state_ds):
-    """set_prompt(dataset, episode) and set_prompt(raw arrays) give the automatic prompt's actions; the
-    chunk queue re-plans every n_action_steps."""
+def test_old_checkpoint_layout_gives_a_clear_error(state_ds, tmp_path):
+    from safetensors.torch import save_file
+
+    policy, _, _ = _policy(state_ds, _cfg())
+    policy.save_pretrained(tmp_path / "old")
+    save_file({"stats_action_mean": torch.zeros(3), "decoder.norm.weight": torch.ones(32)},
+              str(tmp_path / "old" / "model.safetensors"))
+    with pytest.raises(ValueError, match="lerobot-histat 0.1.*retrain"):
+        ICRTHistatPolicy.from_pretrained(tmp_path / "old")
+
+
+def test_use_prompts_and_chunk_queue(state_ds):
+    """use_prompts(dataset, episode) and use_prompts(raw demonstration) give the automatic prompt's actions;
+    the chunk queue re-plans every n_action_steps."""
     cfg = _cfg(n_action_steps=2, prompt_episode=3)
     policy, pre, _ = _policy(state_ds, cfg)
     frames = LeRobotDataset(state_ds.repo_id, root=state_ds.root)
-    task = frames[PromptBank(frames, [], [], rank=0).episode_from[3]]["task"]
-    obs = []
+    start3 = int(state_ds.meta.episodes["dataset_from_index"][3])
+    task = frames[start3]["task"]
+    raw_obs = []
     for t in range(4):
-        o = _obs(frames[t], pre)
-        o["task"] = [task]
-        obs.append(o)
+        o = {k: v[None] for k, v in frames[t].items() if k.startswith("observation.")}
+        raw_obs.append({**o, "task": [task]})
 
     def rollout():
         policy.reset()
-        return torch.stack([policy.select_action(o) for o in obs])
+        return torch.stack([policy.select_action(pre(o)) for o in raw_obs])
 
     auto = rollout()
-    assert len(policy._action_queue) == 0 and policy._step == 4
-    policy.set_prompt(dataset=frames, episode_index=3)
+    policy.config.prompt_episode = None
+    use_prompts(pre, dataset=frames, episodes=[3])
     torch.testing.assert_close(rollout(), auto, atol=1e-6, rtol=0)
-    ep = policy._inference_bank().get_episode(3)
-    policy.set_prompt(states=ep.data["observation.state"], env_states=ep.data["observation.environment_state"],
-                      actions=ep.data["action"], timestamps=ep.timestamps, episode_length=ep.episode_length)
+    bank = PromptBank(frames, ["observation.state", "observation.environment_state"], [],
+                      max_prompt_steps=cfg.max_prompt_steps, seed=0, rank=0)
+    ep = bank.get_episode(3)
+    demo = PromptEpisode(-1, 0, {k: ep.data[k] for k in ("observation.state", "observation.environment_state",
+                                                         "action")}, ep.timestamps, ep.episode_length)
+    use_prompts(pre, prompts=[demo], tasks=[task])
     torch.testing.assert_close(rollout(), auto, atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="environment_state"):
-        policy.set_prompt(states=ep.data["observation.state"], actions=ep.data["action"])
-    policy.set_prompt(None)
-    # Chunk queue: actions 0,1 come from the first chunk, 2,3 from the one predicted at step 2.
+        use_prompts(pre, prompts=[PromptEpisode(-1, 0, {"observation.state": ep.data["observation.state"],
+                                                        "action": ep.data["action"]}, ep.timestamps, 5)],
+                    tasks=[task])
+    # Chunk queue: actions 0,1 come from the chunk predicted at step 0, 2,3 from the one at step 2.
     policy.reset()
-    chunks = []
-    for o in obs:
-        policy.select_action(o)
-        chunks.append(policy.head(policy._last_out).view(1, cfg.chunk_size, -1))
-    torch.testing.assert_close(auto[1], chunks[0][:, 1])
-    torch.testing.assert_close(auto[3], chunks[2][:, 1])
+    first = policy.predict_action_chunk(pre(raw_obs[0]))
+    a = rollout()
+    torch.testing.assert_close(a[1], first[:, 1])
+    window = {k: torch.stack([pre(raw_obs[s])[k][0] for s in range(3)])[None]
+              for k in ("observation.state", "observation.environment_state")}
+    third = policy.predict_action_chunk({**pre(raw_obs[2]), **window, "action": torch.cat([a[0], a[1]])[None]})
+    torch.testing.assert_close(a[3], third[:, 1], atol=1e-5, rtol=0)
 
 
 def test_observation_encoder_depth_rgbd_and_local_backbone_weights(tmp_path):
@@ -328,7 +436,12 @@ def test_mlp_tokenizer_is_trained_through_the_policy_loss(state_ds):
     loss, _ = policy.forward(_batch(state_ds, cfg, pre))
     loss.backward()
     # The MLP tokenizer's own loss reads detached embeddings: only the policy loss can reach the encoder.
-    assert policy.tokenizer.encoder[0].weight.grad.abs().sum() > 0
+    assert policy.model.tokenizer.encoder[0].weight.grad.abs().sum() > 0
+
+
+def test_interleave_order():
+    o, a = torch.zeros(1, 3, 1), torch.ones(1, 3, 1)
+    assert interleave(o, a)[0, :, 0].tolist() == [0, 1, 0, 1, 0, 1]
 
 
 @pytest.mark.slow
@@ -345,7 +458,8 @@ def test_policy_reads_its_prompt(tmp_path):
     dl = torch.utils.data.DataLoader(wds, batch_size=16, shuffle=True, drop_last=True,
                                      generator=torch.Generator().manual_seed(0))
     opt = cfg.get_optimizer_preset().build(policy.get_optim_params())
-    opt.param_groups[0]["lr"] = 1e-3
+    for g in opt.param_groups[:2]:
+        g["lr"] = 1e-3
     step = 0
     while step < 1200:
         for b in dl:
@@ -362,9 +476,7 @@ def test_policy_reads_its_prompt(tmp_path):
         for i, b in enumerate(dl):
             if i == 10:
                 break
-            b = pre(b)
-            right.append(policy.forward(b)[1]["l1_loss"])
-            other = dict(b, task_index=(b["task_index"] + 1) % 4, episode_index=torch.full_like(b["episode_index"], -1))
-            wrong.append(policy.forward(other)[1]["l1_loss"])
+            right.append(policy.forward(pre(b))[1]["l1_loss"])
+            wrong.append(policy.forward(pre(dict(b, task_index=(b["task_index"] + 1) % 4)))[1]["l1_loss"])
     r, w = sum(right) / len(right), sum(wrong) / len(wrong)
     assert w > 2 * r, f"prompt barely matters: right-task L1 {r:.4f}, wrong-task L1 {w:.4f}"

@@ -242,6 +242,45 @@ class PromptBank:
                                                                     strict=True)]
         return self.collate([self.get_episode(e) for e in eps]), eps
 
+    def sample_shared(self, query_episodes: Tensor | np.ndarray, task_indices: Tensor | np.ndarray,
+                      queries_per_prompt: int) -> tuple[list[int], np.ndarray]:
+        """Prompts shared by several queries: ``(prompt episodes (G,), prompt_index (B,))``.
+
+        Per task, ``ceil(n_queries / queries_per_prompt)`` distinct episodes are drawn; query ``b`` gets
+        prompt ``prompt_index[b]``, never its own episode (an extra episode is drawn when every chosen one
+        is the query's own). ``queries_per_prompt=1`` gives every query a prompt of its own.
+        """
+        if queries_per_prompt < 1:
+            raise ValueError(f"queries_per_prompt must be >= 1, got {queries_per_prompt}")
+        q_eps = np.asarray(query_episodes, dtype=np.int64).reshape(-1)
+        tasks = np.asarray(task_indices, dtype=np.int64).reshape(-1)
+        chosen: list[int] = []
+        index = np.empty(len(q_eps), dtype=np.int64)
+        for t in np.unique(tasks):
+            rows = np.nonzero(tasks == t)[0]
+            eps = np.asarray(self.episodes_of_task(int(t)))
+            n = min(len(eps), -(-len(rows) // queries_per_prompt))
+            # Prefer episodes no query of the group comes from (then no query can meet its own).
+            free = np.setdiff1d(eps, q_eps[rows])
+            if len(free) >= n:
+                group = [int(e) for e in self.rng.choice(free, size=n, replace=False)]
+            else:
+                rest = self.rng.choice(np.setdiff1d(eps, free), size=n - len(free), replace=False)
+                group = [int(e) for e in np.concatenate([free, rest])]
+            for j, r in enumerate(rows):
+                fits = [k for k, e in enumerate(group) if e != q_eps[r]]
+                if not fits:  # every drawn prompt is this query's own episode: draw another one
+                    group.append(self.sample_episode(int(q_eps[r]), int(t)))
+                    fits = [len(group) - 1]
+                index[r] = len(chosen) + fits[j % len(fits)]
+            chosen += group
+        return chosen, index
+
+    def library(self, episodes_per_task: int) -> list[PromptEpisode]:
+        """The first ``episodes_per_task`` episodes of every task (the prompts a checkpoint carries)."""
+        return [self.get_episode(e) for t in sorted(self.episodes_by_task)
+                for e in self.episodes_by_task[t][:episodes_per_task]]
+
     @staticmethod
     def collate(prompts: list[PromptEpisode]) -> dict[str, Tensor]:
         """Right-pad prompts to the longest: keys ``(B, M, ...)``, ``timestamps (B, M)``,

@@ -7,8 +7,18 @@ One readable file in the spirit of nanoGPT's ``model.py``. What it adds to the t
   lengths followed by a query) gives, at every real token, exactly what the unpadded sequence would.
 - **Padding mask.** ``valid (B, T)`` marks real tokens; padded keys are never attended to. (A padded query
   row attends to itself only, so nothing becomes NaN; its output is meaningless and must be ignored.)
-- **KV cache.** Pass a :class:`KVCache` to ``forward`` and only the new tokens are computed; their keys and
-  values are appended. Incremental decoding equals full recomputation (tested to 1e-5).
+- **KV cache and shared prefixes.** Pass a :class:`KVCache` and only the new tokens are computed; their
+  keys/values are appended. A cache filled by one pass over G prefix sequences can be gathered into B
+  rows (:meth:`KVCache.gather`) and extended by a pass over B continuations: a prompt shared by several
+  query windows is computed once (training), and a rollout appends one step at a time (inference).
+  Incremental decoding equals full recomputation (tested to 1e-5).
+- **Fused attention where the mask allows.** No cache and no padding -> ``is_causal=True``; one new token
+  that may see every cached one -> no mask at all; PyTorch then picks its fused kernels. Other cases build
+  a boolean mask.
+
+:class:`RolloutContext` keeps the context of a rollout: the prompt, encoded once, then a sliding window of
+at most ``window_steps`` query steps, so that inference never shows the model a longer query history than
+training windows do.
 
 Attention is plain causal in token order (ICRT: no block structure between prompt and query).
 """
@@ -22,7 +32,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
-__all__ = ["DecoderConfig", "CausalDecoder", "KVCache", "SequenceTooLongError"]
+__all__ = ["DecoderConfig", "CausalDecoder", "KVCache", "RolloutContext", "SequenceTooLongError"]
 
 
 class SequenceTooLongError(ValueError):
@@ -36,7 +46,7 @@ class DecoderConfig:
     n_heads: int = 4
     # SwiGLU hidden width; None -> LLaMA's 8/3 * d_model rounded up to a multiple of 64.
     ffn_hidden: int | None = None
-    dropout: float = 0.1
+    dropout: float = 0.0
     # Longest token sequence (positions 0..max_seq_len-1) the model is built for.
     max_seq_len: int = 512
     rope_theta: float = 10000.0
@@ -58,8 +68,7 @@ class RMSNorm(nn.Module):
         self.weight = nn.Parameter(torch.ones(dim))
 
     def forward(self, x: Tensor) -> Tensor:
-        x32 = x.float()
-        return (x32 * torch.rsqrt(x32.pow(2).mean(-1, keepdim=True) + self.eps)).type_as(x) * self.weight
+        return F.rms_norm(x, (x.shape[-1],), self.weight, self.eps)
 
 
 def rope_tables(head_dim: int, max_len: int, theta: float) -> tuple[Tensor, Tensor]:
@@ -70,10 +79,10 @@ def rope_tables(head_dim: int, max_len: int, theta: float) -> tuple[Tensor, Tens
 
 
 def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-    """Rotate pairs (x[..., 2i], x[..., 2i+1]) of ``x (B, H, T, Dh)`` by per-token angles ``(B, 1, T, Dh/2)``."""
-    x1, x2 = x.float()[..., 0::2], x.float()[..., 1::2]
-    out = torch.stack((x1 * cos - x2 * sin, x1 * sin + x2 * cos), dim=-1).flatten(-2)
-    return out.type_as(x)
+    """Rotate the halves (x[..., :Dh/2], x[..., Dh/2:]) of ``x (..., T, Dh)`` by per-token angles
+    ``cos/sin (..., T, Dh/2)`` (the "rotate half" layout: one concat, no interleaving copies)."""
+    x1, x2 = x.chunk(2, dim=-1)
+    return torch.cat((x1 * cos - x2 * sin, x1 * sin + x2 * cos), dim=-1)
 
 
 class KVCache:
@@ -104,6 +113,14 @@ class KVCache:
         if self.valid is not None:
             self.valid = self.valid.index_select(1, index)
 
+    def gather(self, index: Tensor) -> KVCache:
+        """A new cache whose row ``b`` is row ``index[b]`` of this one (batch axis; differentiable)."""
+        out = KVCache(len(self.k))
+        out.k = [None if k is None else k.index_select(0, index) for k in self.k]
+        out.v = [None if v is None else v.index_select(0, index) for v in self.v]
+        out.valid = None if self.valid is None else self.valid.index_select(0, index)
+        return out
+
 
 class Attention(nn.Module):
     def __init__(self, cfg: DecoderConfig):
@@ -114,29 +131,30 @@ class Attention(nn.Module):
         self.dropout = cfg.dropout
         self.resid_drop = nn.Dropout(cfg.dropout)
 
-    def forward(self, x: Tensor, cos: Tensor, sin: Tensor, mask: Tensor, cache: KVCache | None,
-                layer: int) -> Tensor:
+    def forward(self, x: Tensor, cos: Tensor, sin: Tensor, mask: Tensor | None, is_causal: bool,
+                cache: KVCache | None, layer: int) -> Tensor:
         B, T, C = x.shape
-        q, k, v = self.qkv(x).view(B, T, 3, self.n_heads, self.head_dim).permute(2, 0, 3, 1, 4)
-        q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        qkv = self.qkv(x).view(B, T, 3, self.n_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        qk = apply_rope(qkv[:2], cos, sin)  # q and k rotated in one call
+        q, k, v = qk[0], qk[1], qkv[2]
         if cache is not None:
             k, v = cache.append(layer, k, v)
-        y = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
-        )
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
+                                           dropout_p=self.dropout if self.training else 0.0)
         return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, T, C)))
 
 
 class SwiGLU(nn.Module):
     def __init__(self, cfg: DecoderConfig):
         super().__init__()
-        self.w_gate = nn.Linear(cfg.d_model, cfg.ffn_hidden, bias=False)
-        self.w_up = nn.Linear(cfg.d_model, cfg.ffn_hidden, bias=False)
+        self.hidden = cfg.ffn_hidden
+        self.w_gate_up = nn.Linear(cfg.d_model, 2 * cfg.ffn_hidden, bias=False)  # one matmul for both
         self.w_down = nn.Linear(cfg.ffn_hidden, cfg.d_model, bias=False)
         self.drop = nn.Dropout(cfg.dropout)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.drop(self.w_down(F.silu(self.w_gate(x)) * self.w_up(x)))
+        gate, up = self.w_gate_up(x).split(self.hidden, dim=-1)
+        return self.drop(self.w_down(F.silu(gate) * up))
 
 
 class Block(nn.Module):
@@ -147,9 +165,9 @@ class Block(nn.Module):
         self.ffn_norm = RMSNorm(cfg.d_model, cfg.norm_eps)
         self.ffn = SwiGLU(cfg)
 
-    def forward(self, x: Tensor, cos: Tensor, sin: Tensor, mask: Tensor, cache: KVCache | None,
-                layer: int) -> Tensor:
-        x = x + self.attn(self.attn_norm(x), cos, sin, mask, cache, layer)
+    def forward(self, x: Tensor, cos: Tensor, sin: Tensor, mask: Tensor | None, is_causal: bool,
+                cache: KVCache | None, layer: int) -> Tensor:
+        x = x + self.attn(self.attn_norm(x), cos, sin, mask, is_causal, cache, layer)
         return x + self.ffn(self.ffn_norm(x))
 
 
@@ -199,28 +217,119 @@ class CausalDecoder(nn.Module):
         past = cache.length if cache is not None else 0
         if positions is None:
             positions = torch.arange(past, past + T, device=x.device).expand(B, T)
-        if valid is None:
-            valid = torch.ones(B, T, dtype=torch.bool, device=x.device)
-        if T > 0 and int(positions.max()) >= self.cfg.max_seq_len:
-            raise SequenceTooLongError(
-                f"token position {int(positions.max())} does not fit max_seq_len={self.cfg.max_seq_len}; "
-                "raise the decoder's max_seq_len (policy: --policy.max_seq_len) or shorten the sequence"
-            )
-        if int(positions.min()) < 0:
-            raise ValueError("position ids must be >= 0")
+        if T > 0:
+            lo, hi = torch.aminmax(positions)
+            if int(hi) >= self.cfg.max_seq_len:
+                raise SequenceTooLongError(
+                    f"token position {int(hi)} does not fit max_seq_len={self.cfg.max_seq_len}; "
+                    "raise the decoder's max_seq_len (policy: --policy.max_seq_len) or shorten the sequence"
+                )
+            if int(lo) < 0:
+                raise ValueError("position ids must be >= 0")
         cos = self.rope_cos[positions].unsqueeze(1)  # (B, 1, T, Dh/2)
         sin = self.rope_sin[positions].unsqueeze(1)
-
-        # Mask (B, 1, T, past+T): key valid AND key index <= query index (token order); self always allowed.
-        all_valid = valid if cache is None or cache.valid is None else torch.cat([cache.valid, valid], dim=1)
-        q_idx = torch.arange(past, past + T, device=x.device)[:, None]
-        k_idx = torch.arange(past + T, device=x.device)[None, :]
-        mask = (k_idx <= q_idx)[None] & all_valid[:, None, :]
-        mask = (mask | (k_idx == q_idx)[None]).unsqueeze(1)
-        if cache is not None:
-            cache.valid = all_valid
+        mask, is_causal = self._attention_mask(valid, cache, B, T, x.device)
 
         h = self.drop(x)
         for i, block in enumerate(self.blocks):
-            h = block(h, cos, sin, mask, cache, i)
+            h = block(h, cos, sin, mask, is_causal, cache, i)
         return self.norm(h)
+
+    @staticmethod
+    def _attention_mask(valid: Tensor | None, cache: KVCache | None, B: int, T: int,
+                        device) -> tuple[Tensor | None, bool]:
+        """``(mask (B, 1, T, past+T) or None, is_causal)``; updates ``cache.valid``.
+
+        Key j is visible to query i when j is valid and j <= i in token order; a query always sees itself.
+        """
+        past = cache.length if cache is not None else 0
+        if valid is None:
+            valid = torch.ones(B, T, dtype=torch.bool, device=device)
+        all_valid = valid if past == 0 else torch.cat([cache.valid, valid], dim=1)
+        if cache is not None:
+            cache.valid = all_valid
+        every_key_valid = bool(all_valid.all())
+        if every_key_valid and past == 0:
+            return None, True
+        if every_key_valid and T == 1:
+            return None, False
+        q_idx = torch.arange(past, past + T, device=device)[:, None]
+        k_idx = torch.arange(past + T, device=device)[None, :]
+        mask = ((k_idx <= q_idx)[None] & all_valid[:, None, :]) | (k_idx == q_idx)[None]
+        return mask.unsqueeze(1), False
+
+
+class RolloutContext:
+    """Decoder context of a rollout: a prompt encoded once, then a sliding window of query steps.
+
+    Training shows the model query windows of at most ``window_steps`` steps (``[o, a]`` token pairs)
+    after the prompt. A rollout that appended every step forever would soon show it histories it never saw,
+    so: when the next tokens would make the window longer than ``2 * window_steps - 1`` tokens (the last
+    step's observation, without its action), the oldest steps are dropped -- half the window, or more if
+    needed -- and the kept steps are re-encoded after the prompt with contiguous positions. The result is
+    then exactly what a training window starting at the oldest kept step gives (tested), and the re-encoding
+    costs about one extra token per step on average. ``window_steps=1`` keeps no query history at all.
+
+    Tokens are appended in pairs aligned on steps: the first append after :meth:`start` is one observation
+    token; later appends are ``[previous action, observation]``.
+    """
+
+    def __init__(self, decoder: CausalDecoder, window_steps: int):
+        if window_steps < 1:
+            raise ValueError(f"window_steps must be >= 1, got {window_steps}")
+        self.decoder, self.window_steps = decoder, window_steps
+        self.max_query_tokens = 2 * window_steps - 1
+        self.cache: KVCache | None = None
+
+    @property
+    def steps(self) -> int:
+        """Query steps (observation tokens) in the window."""
+        return (self.query.shape[1] + 1) // 2 if self.cache is not None else 0
+
+    @property
+    def batch_size(self) -> int | None:
+        return None if self.cache is None else self._prefix_pos.shape[0]
+
+    def start(self, prefix: Tensor, prefix_valid: Tensor) -> None:
+        """Encode the prompt tokens ``(B, P, D)`` (``prefix_valid (B, P)``) into a fresh cache."""
+        self.cache = self.decoder.new_cache()
+        self._prefix_len = prefix.shape[1]
+        self._prefix_pos = prefix_valid.long().sum(1)  # next position after the prompt
+        self.query = prefix.new_zeros(prefix.shape[0], 0, prefix.shape[2])  # kept query token embeddings
+        if prefix.shape[1]:
+            pos = (prefix_valid.long().cumsum(1) - 1).clamp(min=0)
+            self.decoder(prefix, pos, prefix_valid, cache=self.cache)
+        else:
+            self.cache.valid = prefix_valid
+
+    def append(self, x: Tensor) -> Tensor:
+        """Append tokens ``(B, k, D)`` (all valid) and return their decoder outputs ``(B, k, D)``."""
+        if self.cache is None:
+            raise RuntimeError("RolloutContext.append before start()")
+        B, k, _ = x.shape
+        q = self.query.shape[1]
+        if q + k > self.max_query_tokens:
+            self._drop_oldest(q + k - self.max_query_tokens)
+            q = self.query.shape[1]
+            if q + k > self.max_query_tokens:  # more new steps than the window holds: keep the newest
+                x = x[:, q + k - self.max_query_tokens:]
+                k = x.shape[1]
+        pos = self._prefix_pos[:, None] + q + torch.arange(k, device=x.device)[None]
+        out = self.decoder(x, pos, torch.ones(B, k, dtype=torch.bool, device=x.device), cache=self.cache)
+        self.query = torch.cat([self.query, x], dim=1)
+        return out
+
+    def _drop_oldest(self, need: int) -> None:
+        """Drop whole steps (2 tokens) from the front of the window -- at least ``need`` tokens, at least
+        half the window -- and re-encode the rest after the prompt."""
+        q = self.query.shape[1]
+        steps = (q + 1) // 2  # the window starts with an observation token
+        drop_steps = min(steps, max(self.window_steps // 2, (need + 1) // 2))
+        kept = self.query[:, 2 * drop_steps:]
+        self.cache.keep(torch.arange(self._prefix_len, device=kept.device))
+        self.query = kept[:, :0]
+        if kept.shape[1]:
+            B, t, _ = kept.shape
+            pos = self._prefix_pos[:, None] + torch.arange(t, device=kept.device)[None]
+            self.decoder(kept, pos, torch.ones(B, t, dtype=torch.bool, device=kept.device), cache=self.cache)
+            self.query = kept

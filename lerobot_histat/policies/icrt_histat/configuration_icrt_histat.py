@@ -42,14 +42,19 @@ class ICRTHistatConfig(PreTrainedConfig):
     output at each query observation token predicts the next ``chunk_size`` actions (L1 loss); prompt
     positions get no loss.
 
-    Query window: ``observation_delta_indices = range(n_query_steps)`` -- the query starts at the sampled
-    frame and looks FORWARD (frames past the episode end are padded by LeRobot and ignored), so every
-    frame of an episode is a possible query start and ``action_delta_indices`` covers
-    ``n_query_steps + chunk_size - 1`` actions (query step i predicts actions i .. i+chunk_size-1), plus
-    ``action_token_history`` past actions for chunk tokenizers (FAST).
+    Query window: ``observation_delta_indices = range(-(n_query_steps - 1), 1)`` -- the window ENDS at the
+    sampled frame (frames before the episode start are padded by LeRobot and masked), so a window is what a
+    rollout shows the model at that frame: the prompt, then at most the last ``n_query_steps`` steps
+    (rollouts keep a sliding window of that length, see ``RolloutContext``). ``action_delta_indices``
+    covers the window's actions and the ``chunk_size - 1`` after it (query step i predicts actions
+    i .. i+chunk_size-1), plus ``action_token_history`` past actions for chunk tokenizers (FAST).
+
+    Prompts are shared: the ``B`` query windows of a batch read ``ceil(B_task / queries_per_prompt)``
+    prompts per task (other episodes of that task), each encoded once.
 
     Args (the ones most likely to change):
-        n_query_steps: query length N (steps) per training sample.
+        n_query_steps: query window N (steps) per training sample, and the longest query history a rollout
+            keeps.
         chunk_size: actions predicted per query observation (ICRT: 16).
         n_action_steps: actions taken from one predicted chunk before predicting again (chunk queue);
             must be 1 with temporal ensembling.
@@ -59,10 +64,8 @@ class ICRTHistatConfig(PreTrainedConfig):
             (``exp(0.05 i)`` over its queue, oldest first), which is ``coeff = -0.05`` here: the default.
         d_model, n_layers, n_heads, dropout: decoder size (CPU-friendly default; paper scale is
             768 / 12 / 12).
-        max_seq_len: longest token sequence (2 tokens per step). Training refuses configs whose
-            ``2 * (max_prompt_steps + n_query_steps)`` does not fit. At inference, when the next step would
-            not fit, the OLDEST HALF of the query steps is dropped (the prompt is always kept) and the KV
-            cache is rebuilt once from the kept tokens (see ``ICRTHistatPolicy``).
+        max_seq_len: longest token sequence (2 tokens per step); configs whose
+            ``2 * (max_prompt_steps + n_query_steps)`` does not fit are refused.
         tokenizer: action tokenizer config (``--policy.tokenizer.type=histat|lipvq|vq|lfq|fast|bin|mlp``);
             ``tokenizer.action_dim`` is set from the dataset's action feature.
         detach_action_tokens: stop gradients from the policy loss into the tokenizer (LipVQ-VAE / the
@@ -76,9 +79,11 @@ class ICRTHistatConfig(PreTrainedConfig):
             ``max_prompt_steps`` frames (``'truncate'``).
         allow_same_episode_prompt: a task with a single episode raises an error unless this is True, in
             which case that episode prompts itself (with a warning).
-        prompt_dataset_repo_id / prompt_dataset_root: LeRobotDataset the inference prompts come from
-            (filled with the training dataset automatically, so ``lerobot-eval --policy.path=...`` works while
-            it is on disk).
+        prompt_dataset_repo_id / prompt_dataset_root: LeRobotDataset the pre-processor draws training prompts
+            from (filled with the training dataset automatically).
+        queries_per_prompt: training query windows (of one task) that share one prompt.
+        prompt_library_episodes_per_task: demonstrations per task the checkpoint keeps for inference (in the
+            pre-processor's state), so ``lerobot-eval --policy.path=...`` needs no dataset on disk.
         prompt_task: task text to use when the observation carries none (or an empty string).
         prompt_episode: force this episode index as the prompt (must belong to the task).
         prompt_sampling: ``'first'`` = lowest episode index of the task; ``'random'`` = a seeded draw per
@@ -137,8 +142,8 @@ class ICRTHistatConfig(PreTrainedConfig):
     prompt_task: str | None = None
     prompt_episode: int | None = None
     prompt_sampling: str = "first"
-    # Keep decoded prompt images in memory (per episode: max_prompt_steps * C*H*W * 4 bytes per camera).
-    prompt_cache_images: bool = True
+    queries_per_prompt: int = 8
+    prompt_library_episodes_per_task: int = 4
     seed: int = 1000
 
     # Inference.
@@ -156,7 +161,8 @@ class ICRTHistatConfig(PreTrainedConfig):
         super().__post_init__()
         if self.n_obs_steps != 1:
             raise ValueError(f"icrt_histat uses one observation per token; got n_obs_steps={self.n_obs_steps}")
-        for name in ("n_query_steps", "chunk_size", "n_action_steps", "max_prompt_steps", "max_seq_len"):
+        for name in ("n_query_steps", "chunk_size", "n_action_steps", "max_prompt_steps", "max_seq_len",
+                     "queries_per_prompt", "prompt_library_episodes_per_task"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--policy.{name} must be >= 1, got {getattr(self, name)}")
         if self.n_action_steps > self.chunk_size:
@@ -243,11 +249,11 @@ class ICRTHistatConfig(PreTrainedConfig):
 
     @property
     def observation_delta_indices(self) -> list[int]:
-        return list(range(self.n_query_steps))
+        return list(range(-(self.n_query_steps - 1), 1))
 
     @property
     def action_delta_indices(self) -> list[int]:
-        return list(range(-self.action_token_history, self.n_query_steps + self.chunk_size - 1))
+        return list(range(-(self.n_query_steps - 1) - self.action_token_history, self.chunk_size))
 
     @property
     def reward_delta_indices(self) -> None:

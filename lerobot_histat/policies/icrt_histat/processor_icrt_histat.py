@@ -1,23 +1,351 @@
-"""Pre/post-processors of ``icrt_histat`` (as ``lerobot/policies/act/processor_act.py``).
+"""Pre/post-processors of ``icrt_histat``: LeRobot's default pipeline plus three steps of our own.
 
-Pre: rename -> add batch dim -> device -> normalise ``observation.state``, ``observation.environment_state``,
-cameras and ``action`` per ``config.normalization_mapping`` (MEAN_STD or MIN_MAX, LeRobot's
-``NormalizerProcessorStep``). Images reach the policy as float tensors in [0, 1] (LeRobotDataset decodes
-them so; lerobot-eval's ``preprocess_observation`` converts env uint8 frames the same way).
-Post: unnormalise ``action`` -> CPU.
+Pre-processor (every training batch and every rollout observation goes through it)::
 
-Prompts do not pass through this pipeline (the policy loads them itself); the policy keeps the same
-statistics and normalises them with the same LeRobot code (``ICRTHistatPolicy.normalize``).
+    rename -> add batch dim -> ICRTObservationCheckStep -> device -> ICRTContextStep
+           -> normalise (query, LeRobot's NormalizerProcessorStep) -> ICRTPromptNormalizerStep
+
+- :class:`ICRTObservationCheckStep` checks every observation feature against the policy's config first, so
+  a checkpoint used on the wrong env fails with the feature, both shapes and the fix, not deep inside
+  normalisation.
+- :class:`ICRTContextStep` adds what an ICRT sample needs besides its own frames. In training (a batch with
+  ``action`` windows and ``episode_index``): prompt demonstrations of the same task -- other episodes,
+  shared by up to ``queries_per_prompt`` query windows -- as ``prompt.*`` keys plus ``prompt_index (B,)``
+  naming each query's prompt, and ``action_timestamps`` (episode progress of every action in the window,
+  what HiST-AT's temporal decoder reconstructs). At inference: the prompt *library* -- a few
+  demonstrations per task, stored in the checkpoint (``policy_preprocessor_step_*.safetensors``), so a
+  checkpoint evaluates anywhere without its training dataset; the policy picks one per environment by the
+  task text (``--policy.prompt_task`` / ``prompt_episode`` / ``prompt_sampling``).
+- :class:`ICRTPromptNormalizerStep` normalises the ``prompt.*`` features with the same statistics and
+  LeRobot code as the query.
+
+Post-processor: unnormalise ``action`` -> CPU.
+
+Prompt keys (``G`` prompts of ``M`` steps): ``prompt.<feature>`` ``(G, M, ...)`` for the state, env-state,
+camera and ``action`` features, ``prompt.timestamps (G, M)`` (frame / (episode length - 1)),
+``prompt.is_pad (G, M)``, ``prompt.episode_index (G,)``, ``prompt.task_index (G,)``, ``prompt.task``
+(list of G task texts).
 """
 
 from __future__ import annotations
 
+import logging
+from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
-from lerobot.processor import PolicyAction, PolicyProcessorPipeline, make_default_pre_post_processors
+from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
+from lerobot.processor import (
+    NormalizerProcessorStep,
+    PolicyAction,
+    PolicyProcessorPipeline,
+    ProcessorStep,
+    ProcessorStepRegistry,
+)
+from lerobot.processor.converters import create_transition
+from lerobot.processor import TransitionKey
+from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
+from torch import Tensor
 
-from lerobot_histat.policies.icrt_histat.configuration_icrt_histat import ICRTHistatConfig
+from lerobot_histat.datasets.prompt_bank import PromptBank, PromptBankError, PromptEpisode
+from lerobot_histat.policies.icrt_histat.configuration_icrt_histat import ACTION, ICRTHistatConfig
+
+logger = logging.getLogger(__name__)
+
+PROMPT = "prompt."
+PROMPT_INDEX = "prompt_index"
+ACTION_TIMESTAMPS = "action_timestamps"
+
+
+class ObservationMismatchError(ValueError):
+    """An observation does not match the features the policy was trained on."""
+
+
+def _comp(transition) -> dict[str, Any]:
+    return dict(transition.get(TransitionKey.COMPLEMENTARY_DATA) or {})
+
+
+@ProcessorStepRegistry.register("icrt_histat_observation_check")
+@dataclass
+class ICRTObservationCheckStep(ProcessorStep):
+    """Checks each observation feature's per-step shape against the policy config (before normalisation).
+
+    ``features``: ``{key: shape}`` of the policy's input features. At inference an observation key the
+    policy never saw is an error too (training batches may carry extra dataset columns).
+    """
+
+    features: dict[str, list[int]] = field(default_factory=dict)
+
+    def __call__(self, transition):
+        obs = transition.get(TransitionKey.OBSERVATION) or {}
+        if not obs:  # e.g. actions only (normalising a demonstration's actions)
+            return transition
+        action = transition.get(TransitionKey.ACTION)
+        training = isinstance(action, Tensor) and action.ndim == 3
+        for key, shape in self.features.items():
+            if key not in obs:
+                what = "camera" if ".images." in key else "feature"
+                raise ObservationMismatchError(
+                    f"the observation has no {what} {key!r}, which the policy was trained on (its inputs: "
+                    f"{sorted(self.features)}; got {sorted(obs)}). Evaluate on the env/cameras the checkpoint was "
+                    "trained with (e.g. --env.obs_type / --env.camera_names), or train on data from this env."
+                )
+            got = tuple(torch.as_tensor(obs[key]).shape)
+            want = tuple(shape)
+            if got[len(got) - len(want):] != want or len(got) < len(want):
+                hint = (" (C, H, W): resize the camera (--env.observation_height/--env.observation_width) or retrain"
+                        " at this size" if len(want) == 3 else
+                        ": this env's observation differs from the training data's; evaluate on the env the "
+                        "checkpoint was trained on, or train on data recorded in this env")
+                raise ObservationMismatchError(
+                    f"observation feature {key!r} has per-step shape {got[len(got) - len(want):] if len(got) >= len(want) else got} "
+                    f"but the policy was trained with {want}{hint}"
+                )
+        if not training:
+            unknown = sorted(k for k in obs if k not in self.features and not k.endswith("_is_pad"))
+            if unknown:
+                raise ObservationMismatchError(
+                    f"the observation carries {unknown}, which the policy never saw in training (its inputs: "
+                    f"{sorted(self.features)}). Evaluate on the env the checkpoint was trained on, drop or rename "
+                    "the key (lerobot-eval --rename_map), or train with it."
+                )
+        return transition
+
+    def get_config(self) -> dict[str, Any]:
+        return {"features": {k: list(v) for k, v in self.features.items()}}
+
+    def transform_features(self, features):
+        return features
+
+
+@ProcessorStepRegistry.register("icrt_histat_context")
+@dataclass
+class ICRTContextStep(ProcessorStep):
+    """Adds prompts and action timestamps (see the module docstring).
+
+    Args:
+        repo_id, root: the LeRobotDataset training prompts come from (the policy fills them in from the
+            training dataset; opened lazily, never downloaded when ``HF_HUB_OFFLINE`` is set).
+        state_keys, image_keys: the features a prompt carries besides ``action``.
+        action_offsets: the policy's ``action_delta_indices`` (frame offsets of the action window), for the
+            episode progress of each action.
+        use_prompt: False for the BC-Transformer baseline (timestamps only).
+        max_prompt_steps, subsample, allow_same_episode, seed: see :class:`PromptBank`.
+        queries_per_prompt: training query windows of the same task sharing one prompt.
+        library_episodes_per_task: demonstrations per task kept for inference (saved with the checkpoint).
+    """
+
+    repo_id: str | None = None
+    root: str | None = None
+    state_keys: list[str] = field(default_factory=list)
+    image_keys: list[str] = field(default_factory=list)
+    action_offsets: list[int] = field(default_factory=lambda: [0])
+    use_prompt: bool = True
+    max_prompt_steps: int = 48
+    subsample: str = "uniform"
+    allow_same_episode: bool = False
+    seed: int = 1000
+    queries_per_prompt: int = 8
+    library_episodes_per_task: int = 4
+    library_tasks: list[str] = field(default_factory=list)
+
+    def __post_init__(self):
+        self._bank: PromptBank | None = None
+        self._library: dict[str, Tensor] | None = None
+        self._library_device: dict[str, Tensor] | None = None
+        self._offsets = torch.tensor(self.action_offsets, dtype=torch.long)
+
+    # -- sources -------------------------------------------------------------------------------------
+    def bank(self) -> PromptBank:
+        """The training dataset's prompt bank (opened on first use)."""
+        if self._bank is None:
+            if self.repo_id is None:
+                raise PromptBankError(
+                    "no prompt dataset: the pre-processor's icrt_histat_context step has no repo_id/root. Build the "
+                    "processors from a policy created from a dataset (make_policy(cfg, ds_meta=...), as lerobot-train "
+                    "does), or call use_prompts(preprocessor, dataset=...)"
+                )
+            self._bank = PromptBank.from_repo(
+                self.repo_id, self.root, state_keys=self.state_keys, image_keys=self.image_keys,
+                max_prompt_steps=self.max_prompt_steps, subsample=self.subsample,
+                allow_same_episode=self.allow_same_episode, seed=self.seed,
+            )
+            self._ep_from = self._episode_table(self._bank.episode_from)
+            self._ep_len = self._episode_table(self._bank.episode_len)
+        return self._bank
+
+    @staticmethod
+    def _episode_table(values: dict[int, int]) -> Tensor:
+        table = torch.full((max(values) + 1,), -1, dtype=torch.long)
+        table[list(values)] = torch.tensor(list(values.values()), dtype=torch.long)
+        return table
+
+    def set_library(self, prompts: list[PromptEpisode], tasks: list[str]) -> None:
+        """Use these (unnormalised) demonstrations as the inference prompts; ``tasks[i]`` is the task text
+        of ``prompts[i]``."""
+        if not prompts:
+            raise PromptBankError("set_library needs at least one prompt demonstration")
+        batch = PromptBank.collate(prompts)
+        lib = {f"{PROMPT}{k}": v for k, v in batch.items() if k not in ("timestamps", "prompt_is_pad")}
+        lib[f"{PROMPT}timestamps"] = batch["timestamps"]
+        lib[f"{PROMPT}is_pad"] = batch["prompt_is_pad"]
+        lib[f"{PROMPT}episode_index"] = torch.tensor([p.episode_index for p in prompts])
+        lib[f"{PROMPT}task_index"] = torch.tensor([p.task_index for p in prompts])
+        lib[f"{PROMPT}episode_length"] = torch.tensor([p.episode_length for p in prompts])
+        self._library, self._library_device = lib, None
+        self.library_tasks = list(tasks)
+
+    def library(self) -> dict[str, Tensor]:
+        if self._library is None:
+            bank = self.bank()
+            prompts = bank.library(self.library_episodes_per_task)
+            self.set_library(prompts, [bank.task_text[p.task_index] for p in prompts])
+        return self._library
+
+    # -- the step ------------------------------------------------------------------------------------
+    def __call__(self, transition):
+        comp = _comp(transition)
+        action = transition.get(TransitionKey.ACTION)
+        obs = transition.get(TransitionKey.OBSERVATION) or {}
+        device = next((v.device for v in obs.values() if isinstance(v, Tensor)), torch.device("cpu"))
+        if isinstance(action, Tensor) and action.ndim == 3 and "episode_index" in comp:
+            comp.update(self._training_context(comp, device))
+        elif self.use_prompt:
+            comp.update(self._inference_library(device))
+        transition = dict(transition)
+        transition[TransitionKey.COMPLEMENTARY_DATA] = comp
+        return transition
+
+    def _training_context(self, comp: dict[str, Any], device) -> dict[str, Any]:
+        for key in ("index", "task_index"):
+            if key not in comp:
+                raise ValueError(f"an icrt_histat training batch needs {key!r} (LeRobotDataset provides it)")
+        bank = self.bank()
+        ep = torch.as_tensor(comp["episode_index"]).long().cpu().reshape(-1)
+        frame = torch.as_tensor(comp["index"]).long().cpu().reshape(-1) - self._ep_from[ep]
+        length = self._ep_len[ep]
+        f = (frame[:, None] + self._offsets[None]).clamp(min=0)
+        f = torch.minimum(f, (length - 1)[:, None])
+        out: dict[str, Any] = {ACTION_TIMESTAMPS: (f.float() / (length - 1).clamp(min=1)[:, None].float()).to(device)}
+        if self.use_prompt:
+            episodes, index = bank.sample_shared(ep.numpy(), torch.as_tensor(comp["task_index"]).cpu().numpy(),
+                                                 self.queries_per_prompt)
+            prompts = [bank.get_episode(e) for e in episodes]
+            batch = PromptBank.collate(prompts)
+            for k, v in batch.items():
+                name = {"timestamps": "timestamps", "prompt_is_pad": "is_pad"}.get(k, k)
+                out[f"{PROMPT}{name}"] = v.to(device)
+            out[f"{PROMPT}episode_index"] = torch.tensor(episodes, device=device)
+            out[f"{PROMPT}task_index"] = torch.tensor([p.task_index for p in prompts], device=device)
+            out[PROMPT_INDEX] = torch.from_numpy(index).to(device)
+        return out
+
+    def _inference_library(self, device) -> dict[str, Any]:
+        lib = self.library()
+        if self._library_device is None or next(iter(self._library_device.values())).device != device:
+            # Cached per device: the same tensor objects every call, so the prompt normaliser caches too.
+            self._library_device = {k: v.to(device) for k, v in lib.items()}
+        return {**self._library_device, f"{PROMPT}task": list(self.library_tasks)}
+
+    # -- (de)serialisation ---------------------------------------------------------------------------
+    def get_config(self) -> dict[str, Any]:
+        if self._library is None and self.use_prompt and self.repo_id is not None:
+            self.library()  # build it now so that the saved config and state agree
+        return {
+            "repo_id": self.repo_id, "root": self.root, "state_keys": self.state_keys,
+            "image_keys": self.image_keys, "action_offsets": list(self.action_offsets),
+            "use_prompt": self.use_prompt, "max_prompt_steps": self.max_prompt_steps,
+            "subsample": self.subsample, "allow_same_episode": self.allow_same_episode, "seed": self.seed,
+            "queries_per_prompt": self.queries_per_prompt,
+            "library_episodes_per_task": self.library_episodes_per_task, "library_tasks": self.library_tasks,
+        }
+
+    def state_dict(self) -> dict[str, Tensor]:
+        if self._library is None and self.use_prompt and self.repo_id is not None:
+            self.library()
+        return {} if self._library is None else {k: v.contiguous() for k, v in self._library.items()}
+
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        if state:
+            self._library, self._library_device = {k: v.clone() for k, v in state.items()}, None
+
+    def transform_features(self, features):
+        return features
+
+
+@ProcessorStepRegistry.register("icrt_histat_prompt_normalizer")
+@dataclass
+class ICRTPromptNormalizerStep(NormalizerProcessorStep):
+    """Normalises the ``prompt.*`` features exactly as LeRobot's normaliser does the query (same class, same
+    statistics). The inference library is normalised once and cached (same tensor objects each call)."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        self._cache: tuple[Tensor, dict[str, Tensor]] | None = None
+
+    def __call__(self, transition):
+        comp = _comp(transition)
+        keys = [k for k in comp if k.startswith(PROMPT) and k[len(PROMPT):] in self.features]
+        if not keys:
+            return transition
+        first = comp[keys[0]]
+        if self._cache is not None and self._cache[0] is first:
+            comp.update(self._cache[1])
+        else:
+            obs = {k[len(PROMPT):]: comp[k] for k in keys if k != f"{PROMPT}{ACTION}"}
+            sub = NormalizerProcessorStep.__call__(
+                self, create_transition(observation=obs or None, action=comp.get(f"{PROMPT}{ACTION}")))
+            done = {f"{PROMPT}{k}": v for k, v in (sub[TransitionKey.OBSERVATION] or {}).items()}
+            if sub[TransitionKey.ACTION] is not None:
+                done[f"{PROMPT}{ACTION}"] = sub[TransitionKey.ACTION]
+            if PROMPT_INDEX not in comp:  # inference library: the same objects come back every call
+                self._cache = (first, done)
+            comp.update(done)
+        transition = dict(transition)
+        transition[TransitionKey.COMPLEMENTARY_DATA] = comp
+        return transition
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features
+
+
+def find_context_step(preprocessor: PolicyProcessorPipeline) -> ICRTContextStep:
+    for step in preprocessor.steps:
+        if isinstance(step, ICRTContextStep):
+            return step
+    raise ValueError("this pre-processor has no icrt_histat_context step; build it with "
+                     "make_icrt_histat_pre_post_processors (or load an icrt_histat checkpoint's processors)")
+
+
+def use_prompts(preprocessor: PolicyProcessorPipeline, *, dataset=None, episodes: list[int] | None = None,
+                prompts: list[PromptEpisode] | None = None, tasks: list[str] | None = None) -> None:
+    """Choose the inference prompts of an ``icrt_histat`` pre-processor.
+
+    Either ``dataset`` (a local ``LeRobotDataset`` with the training features) and ``episodes`` (indices in
+    it; default: the first few per task), or ``prompts`` (:class:`PromptEpisode` objects, unnormalised, as a
+    dataset stores them) with their ``tasks`` texts. The prompts are then normalised by the pre-processor
+    like every observation; the policy picks one per environment by task text at ``reset()``.
+    """
+    step = find_context_step(preprocessor)
+    if prompts is None:
+        if dataset is None:
+            raise ValueError("use_prompts needs dataset=... (with episodes=[...]) or prompts=[...] with tasks=[...]")
+        bank = PromptBank(dataset, step.state_keys, step.image_keys, step.max_prompt_steps, step.subsample,
+                          seed=step.seed, rank=0)
+        prompts = ([bank.get_episode(e) for e in episodes] if episodes is not None
+                   else bank.library(step.library_episodes_per_task))
+        tasks = [bank.task_text[p.task_index] for p in prompts]
+    if tasks is None or len(tasks) != len(prompts):
+        raise ValueError("use_prompts(prompts=...) needs one task text per prompt: tasks=[...]")
+    for p in prompts:
+        missing = [k for k in [*step.state_keys, *step.image_keys, ACTION] if k not in p.data]
+        if missing:
+            raise ValueError(f"prompt demonstration lacks {missing}; the policy needs "
+                             f"{[*step.state_keys, *step.image_keys, ACTION]}")
+    step.set_library(prompts, tasks)
 
 
 def make_icrt_histat_pre_post_processors(
@@ -27,4 +355,22 @@ def make_icrt_histat_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    return make_default_pre_post_processors(config, dataset_stats, normalizer_device=config.device)
+    s = make_default_policy_processor_steps(config, dataset_stats)
+    check = ICRTObservationCheckStep(features={k: list(ft.shape) for k, ft in config.input_features.items()})
+    context = ICRTContextStep(
+        repo_id=config.prompt_dataset_repo_id, root=config.prompt_dataset_root,
+        state_keys=[k for k, ft in config.input_features.items() if ft.type is not FeatureType.VISUAL],
+        image_keys=sorted(config.image_features), action_offsets=list(config.action_delta_indices),
+        use_prompt=config.use_prompt, max_prompt_steps=config.max_prompt_steps, subsample=config.prompt_subsample,
+        allow_same_episode=config.allow_same_episode_prompt, seed=config.seed,
+        queries_per_prompt=config.queries_per_prompt,
+        library_episodes_per_task=config.prompt_library_episodes_per_task,
+    )
+    prompt_norm = ICRTPromptNormalizerStep(
+        features={**config.input_features, **config.output_features}, norm_map=config.normalization_mapping,
+        stats=dataset_stats,
+    )
+    return make_policy_processor_pipelines(
+        input_steps=[s.rename_observations, s.add_batch_dim, check, s.to_device, context, s.normalize, prompt_norm],
+        output_steps=[s.unnormalize, s.to_cpu],
+    )
