@@ -8,7 +8,7 @@ export HF_HUB_OFFLINE ?= 1
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup system venv test test-slow demo bench clean
+.PHONY: setup system venv constraints test test-slow demo bench clean
 
 setup: system venv
 
@@ -16,14 +16,20 @@ system:
 	@bash scripts/setup_system.sh
 
 # Python 3.12 is required by lerobot 0.6; find one without hard-coding a path.
-$(STAMP): pyproject.toml
+# constraints.txt pins the exact versions that pass here (pyproject.toml keeps ranges); a change to
+# either file re-installs.
+$(STAMP): pyproject.toml constraints.txt
 	@if [ ! -x $(PY) ]; then bash scripts/make_venv.sh $(VENV); fi
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -e '.[test]'
+	$(PY) -m pip install -q -c constraints.txt --upgrade pip
+	$(PY) -m pip install -c constraints.txt -e '.[test]'
 	$(PY) -m pip check
 	@touch $(STAMP)
 
 venv: $(STAMP)
+
+# Re-pin constraints.txt to what the venv holds now (after a dependency change that `make test` passes).
+constraints:
+	bash scripts/freeze_constraints.sh $(VENV)
 
 test: setup
 	$(PY) -m pytest -q

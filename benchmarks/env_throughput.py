@@ -99,7 +99,7 @@ def measure_steps(env_type: str, camera: bool, n_steps: int) -> dict:
 
 
 def measure_record(env_type: str, camera: bool, use_videos: bool, n_episodes: int, durable: bool = True) -> dict:
-    from lerobot_histat.datasets import record as rec
+    from lerobot_histat.datasets import recording as rec
 
     cfg = env_config(env_type, camera)
     with tempfile.TemporaryDirectory() as tmp:

@@ -16,8 +16,6 @@ import torch
 
 from lerobot_histat.envs.maniskill import AGENT_POS_DIM, TASKS, ManiSkillEnvConfig
 
-pytest.importorskip("mani_skill")
-
 
 # -- config (no simulator) -------------------------------------------------------------------------------
 def test_unknown_task_names_valid_choices():

@@ -85,6 +85,13 @@ def test_other_registered_task_is_accepted_with_probed_dims():
         bad.make_single_env(render_mode=None).reset(seed=0)
 
 
+def test_missing_simulator_fails_naming_the_install_fix():
+    from lerobot_histat.envs.base import import_simulator
+
+    with pytest.raises(ImportError, match="no-such-sim is a dependency of lerobot-histat.*constraints.txt"):
+        import_simulator("no_such_simulator_module", "no-such-sim")
+
+
 @pytest.mark.parametrize(("robot", "mode", "dim"), [("Panda", "OSC_POSITION", 4), ("UR5e", "JOINT_VELOCITY", 7)])
 def test_other_control_modes(robot, mode, dim):
     cfg = RobosuiteEnvConfig(task="Lift", robot=robot, obs_type="state", control_mode=mode)

@@ -18,8 +18,6 @@ from lerobot_histat.experts.evaluate import (
     wilson_interval,
 )
 
-pytest.importorskip("mani_skill")
-
 TASKS = ("PickCube-v1", "PushCube-v1", "StackCube-v1")
 
 

@@ -1,8 +1,9 @@
-"""Tests of ``lerobot-histat-record`` (lerobot_histat/datasets/record.py).
+"""Tests of ``lerobot-histat-record`` (lerobot_histat/datasets/recording/).
 
 Most tests drive the recorder with a tiny fake env type (``histat_fake``: a point that must reach a goal,
 following the shared env convention) and its scripted expert, so they run in seconds and do not depend
-on a simulator. The last tests go through the real env configs (robosuite / ManiSkill) when installed.
+on a simulator. The last tests go through the real env configs (robosuite / ManiSkill), which are
+dependencies: they fail, not skip, when those do not import.
 """
 
 from __future__ import annotations
@@ -22,7 +23,9 @@ import numpy as np
 import pytest
 from lerobot.envs.configs import EnvConfig
 
-from lerobot_histat.datasets import record as rec
+import lerobot_histat.envs  # noqa: F401  (registers the real env types the last tests use)
+from lerobot_histat.datasets import recording as rec
+from lerobot_histat.datasets.recording.cli import main as record_main
 
 FAKE_TASKS = {
     "Reach-v0": ("move the dot to the goal", 2),
@@ -166,9 +169,10 @@ def tree_digest(root: Path) -> str:
 
 
 def _cli_main() -> None:
-    """Entry point of the subprocess in the kill test: the real CLI with the fake expert."""
-    rec._default_expert_factory = fake_expert_factory
-    rec.main()
+    """Entry point of the subprocess in the kill test: the console script's entry with the fake expert."""
+    from lerobot_histat.datasets.record import main
+
+    main(expert_factory=fake_expert_factory)
 
 
 # -- recording --------------------------------------------------------------------------------------------
@@ -366,19 +370,14 @@ def test_tasks_with_different_features_need_padding(tmp_path):
 def test_cli_bad_env_options_fail_clearly_and_write_nothing(tmp_path, monkeypatch, capsys, argv, message):
     root = tmp_path / "ds"
     monkeypatch.setattr(sys, "argv", ["lerobot-histat-record", "--env.type=histat_fake", f"--root={root}", *argv])
-    monkeypatch.setattr(rec, "_default_expert_factory", fake_expert_factory)
     with pytest.raises((ValueError, SystemExit)) as err:
-        rec.main()
+        record_main(expert_factory=fake_expert_factory)
     text = str(err.value) + capsys.readouterr().err
     assert message in text
     assert not root.exists()
 
 
 def _real_env_config(env_type: str):
-    try:
-        import lerobot_histat.envs  # noqa: F401
-    except ImportError as e:
-        pytest.skip(f"env types not importable yet: {e}")
     return EnvConfig.get_choice_class(env_type)
 
 
@@ -423,7 +422,7 @@ def test_compaction_keeps_values_and_survives_interruption(tmp_path):
     assert not rec.compact_dataset(root, "local/fake"), "nothing left to compact"
 
     # A compaction killed between its two renames: the next run puts the dataset back and goes on.
-    tmp, old = rec._compaction_paths(root)
+    tmp, old = rec.compaction_paths(root)
     os.replace(root, old)
     tmp.mkdir()
     reports = rec.record_dataset(make_cfg(root, num_episodes=4, extra_tasks=["Push-v0"], use_videos=True,

@@ -17,7 +17,7 @@ import importlib
 import sys
 
 _SUBCOMMANDS = {
-    "record": ("lerobot_histat.datasets.record", "main"),
+    "record": ("lerobot_histat.datasets.recording.cli", "main"),
     "convert": ("lerobot_histat.datasets.convert_hdf5", "main"),
     "experts": ("lerobot_histat.experts.evaluate", "main"),
     "train": ("lerobot.scripts.lerobot_train", "main"),
@@ -33,14 +33,13 @@ def _info() -> None:
     from lerobot_histat.tokenizers import REGISTRY
 
     lerobot_histat.register()
-    from lerobot_histat.experts.base import _EXPERTS
-    import lerobot_histat.experts  # noqa: F401
+    from lerobot_histat.experts import registered_experts
 
     print(f"lerobot-histat {lerobot_histat.__version__}")
     print("policy types : " + ", ".join(t for t in PreTrainedConfig.get_known_choices() if "icrt" in t))
     print("tokenizers   : " + ", ".join(sorted(REGISTRY)) + "   (--policy.tokenizer.type=...)")
     print("env types    : " + ", ".join(t for t in EnvConfig.get_known_choices() if t in ("maniskill", "robosuite")))
-    print("experts      : " + ", ".join(f"{e}:{t}" for e, t in sorted(_EXPERTS)))
+    print("experts      : " + ", ".join(f"{e}:{t}" for e, t in registered_experts()))
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -3,13 +3,12 @@
 Each module registers an ``EnvConfig`` subclass whose ``create_envs`` builds vectorised gym envs for
 ``lerobot-eval``, and offers ``make_single_env(cfg)`` that returns one LeRobot-convention gym env
 (``agent_pos``, ``pixels/<camera>`` uint8 HWC, ``info['is_success']``, ``task_description``) for the
-recorder and the scripted experts.
+recorder and the scripted experts. What the two share (features, spaces, depth images, vector envs,
+the end-of-episode rule) is in ``base.py``.
 """
 
-from lerobot_histat.envs.maniskill import ManiSkillEnvConfig  # noqa: F401
-from lerobot_histat.envs.robosuite import RobosuiteEnvConfig  # noqa: F401
+from lerobot_histat.envs.base import make_single_env
+from lerobot_histat.envs.maniskill import ManiSkillEnvConfig
+from lerobot_histat.envs.robosuite import RobosuiteEnvConfig
 
-
-def make_single_env(cfg, render_mode: str | None = "rgb_array"):
-    """One (non-vectorised) env for an env config of ours."""
-    return cfg.make_single_env(render_mode=render_mode)
+__all__ = ["ManiSkillEnvConfig", "RobosuiteEnvConfig", "make_single_env"]

@@ -39,14 +39,15 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from functools import partial
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from lerobot.configs import FeatureType, PolicyFeature
-from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
-from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+from lerobot.configs import PolicyFeature
+from lerobot.envs.configs import EnvConfig
+
+from lerobot_histat.envs.base import OBS_TYPES, SimEnv, SimEnvConfigMixin, check_choice, name_list
+from lerobot_histat.envs.base import depth_to_uint8, import_simulator
 
 logger = logging.getLogger(__name__)
 
@@ -91,7 +92,6 @@ CONTROL_MODES = (
     "pd_joint_pos",
 )
 SIM_BACKENDS = ("auto", "physx_cpu", "physx_cuda", "cpu", "gpu")
-OBS_TYPES = ("state", "pixels_agent_pos")
 AGENT_POS_DIM = 16
 
 VULKAN_HELP = (
@@ -125,11 +125,6 @@ def action_names(control_mode: str) -> list[str]:
     return ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
 
 
-def _check_choice(name: str, value: Any, choices: tuple | list | dict) -> None:
-    if value not in choices:
-        raise ValueError(f"unknown {name} {value!r}; valid choices: {', '.join(map(str, choices))}")
-
-
 def resolve_sim_backend(sim_backend: str) -> str:
     """``auto`` -> ``physx_cuda`` when torch sees a GPU, else ``physx_cpu``."""
     if sim_backend != "auto":
@@ -141,7 +136,7 @@ def resolve_sim_backend(sim_backend: str) -> str:
 
 @EnvConfig.register_subclass("maniskill")
 @dataclass
-class ManiSkillEnvConfig(EnvConfig):
+class ManiSkillEnvConfig(SimEnvConfigMixin, EnvConfig):
     """ManiSkill3 tabletop tasks with the Panda arm, in LeRobot's env convention (see module doc)."""
 
     task: str | None = "PickCube-v1"
@@ -169,14 +164,13 @@ class ManiSkillEnvConfig(EnvConfig):
     features_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        _check_choice("ManiSkill task", self.task, TASKS)
-        _check_choice("obs_type", self.obs_type, OBS_TYPES)
-        _check_choice("control_mode", self.control_mode, CONTROL_MODES)
-        _check_choice("sim_backend", self.sim_backend, SIM_BACKENDS)
-        if isinstance(self.camera_names, str):  # allow "--env.camera_names=a,b" style strings
-            self.camera_names = [c.strip() for c in self.camera_names.split(",") if c.strip()]
+        check_choice("ManiSkill task", self.task, TASKS)
+        check_choice("obs_type", self.obs_type, OBS_TYPES)
+        check_choice("control_mode", self.control_mode, CONTROL_MODES)
+        check_choice("sim_backend", self.sim_backend, SIM_BACKENDS)
+        self.camera_names = name_list(self.camera_names)
         for cam in self.camera_names:
-            _check_choice("camera", cam, CAMERAS)
+            check_choice("camera", cam, CAMERAS)
         if self.obs_type == "pixels_agent_pos" and not self.camera_names:
             raise ValueError("obs_type 'pixels_agent_pos' needs at least one camera in camera_names")
         if self.fps <= 0 or 100 % self.fps:
@@ -187,17 +181,7 @@ class ManiSkillEnvConfig(EnvConfig):
             raise ValueError(f"episode_length must be >= 0 (0 = task default), got {self.episode_length}")
         if self.episode_length == 0:
             self.episode_length = TASKS[self.task].default_episode_length
-
-        self.features[ACTION] = PolicyFeature(type=FeatureType.ACTION, shape=(self.action_dim,))
-        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(AGENT_POS_DIM,))
-        self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(self.env_state_dim,))
-        self.features_map.update(
-            {ACTION: ACTION, "agent_pos": OBS_STATE, "environment_state": OBS_ENV_STATE}
-        )
-        for key in self.image_keys:
-            shape = (self.observation_height, self.observation_width, 3)
-            self.features[f"pixels/{key}"] = PolicyFeature(type=FeatureType.VISUAL, shape=shape)
-            self.features_map[f"pixels/{key}"] = f"{OBS_IMAGES}.{key}"
+        self.declare_features(self.action_dim, AGENT_POS_DIM, self.env_state_dim)
 
     # -- derived facts ------------------------------------------------------------------------------
     @property
@@ -209,16 +193,6 @@ class ManiSkillEnvConfig(EnvConfig):
     @property
     def env_state_dim(self) -> int:
         return sum(n for _, n in TASKS[self.task].state_blocks)
-
-    @property
-    def image_keys(self) -> list[str]:
-        """Keys under ``pixels`` (RGB cameras, then their depth images)."""
-        if self.obs_type != "pixels_agent_pos":
-            return []
-        keys = list(self.camera_names)
-        if self.use_depth:
-            keys += [f"{cam}_depth" for cam in self.camera_names]
-        return keys
 
     @property
     def robot_uids(self) -> str:
@@ -255,24 +229,6 @@ class ManiSkillEnvConfig(EnvConfig):
         """One LeRobot-convention env (not vectorised), for the recorder, experts and tests."""
         return ManiSkillLeRobotEnv(self, render_mode=render_mode)
 
-    def create_envs(
-        self, n_envs: int, use_async_envs: bool = False
-    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        """``{"maniskill": {0: VectorEnv}}`` as ``lerobot.envs.factory.make_env`` / lerobot-eval expect."""
-        if n_envs < 1:
-            raise ValueError(f"n_envs must be >= 1, got {n_envs}")
-        env_cls = _make_vec_env_cls(use_async_envs, n_envs)
-        # partial of a module-level function: picklable for AsyncVectorEnv's worker processes
-        fns = [partial(_make_env_from_config, self, self.render_mode) for _ in range(n_envs)]
-        extra: dict[str, Any] = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
-        if env_cls is gym.vector.AsyncVectorEnv:
-            extra["context"] = "forkserver"
-        return {self.type: {0: env_cls(fns, **extra)}}
-
-
-def _make_env_from_config(cfg: ManiSkillEnvConfig, render_mode: str | None) -> ManiSkillLeRobotEnv:
-    return cfg.make_single_env(render_mode=render_mode)
-
 
 def _np(x) -> np.ndarray:
     """ManiSkill returns batched torch tensors (batch 1, maybe on GPU): first element as numpy."""
@@ -282,37 +238,21 @@ def _np(x) -> np.ndarray:
     return x[0] if x.ndim >= 1 and x.shape[0] == 1 else x
 
 
-class ManiSkillLeRobotEnv(gym.Env):
+class ManiSkillLeRobotEnv(SimEnv):
     """One ManiSkill3 env in LeRobot's observation/info convention (see the module docstring)."""
 
     def __init__(self, cfg: ManiSkillEnvConfig, render_mode: str | None = "rgb_array"):
-        self.cfg = cfg
-        self.task = cfg.task
-        self.task_description = TASKS[cfg.task].description
-        self.render_mode = render_mode
-        self.metadata = {"render_modes": ["rgb_array"], "render_fps": cfg.fps}
-        self._max_episode_steps = cfg.episode_length  # read by lerobot-eval's rollout
-        self._elapsed = 0
         self._env = self._make_maniskill_env(cfg, render_mode)
         self.unwrapped_ms = self._env.unwrapped
-
         low = self._env.action_space.low
         high = self._env.action_space.high
-        self.action_space = gym.spaces.Box(
+        action_space = gym.spaces.Box(
             low=np.asarray(low, np.float32).reshape(-1)[-cfg.action_dim :],
             high=np.asarray(high, np.float32).reshape(-1)[-cfg.action_dim :],
             dtype=np.float32,
         )
-        spaces: dict[str, gym.Space] = {
-            "agent_pos": gym.spaces.Box(-np.inf, np.inf, (AGENT_POS_DIM,), np.float32),
-            "environment_state": gym.spaces.Box(-np.inf, np.inf, (cfg.env_state_dim,), np.float32),
-        }
-        if cfg.image_keys:
-            shape = (cfg.observation_height, cfg.observation_width, 3)
-            spaces["pixels"] = gym.spaces.Dict(
-                {k: gym.spaces.Box(0, 255, shape, np.uint8) for k in cfg.image_keys}
-            )
-        self.observation_space = gym.spaces.Dict(spaces)
+        super().__init__(cfg, TASKS[cfg.task].description, render_mode, AGENT_POS_DIM, cfg.env_state_dim,
+                         action_space)
         # Per-dimension names, used by the recorder for dataset feature "names".
         self.agent_pos_names = AGENT_POS_NAMES
         self.environment_state_names = environment_state_names(cfg.task)
@@ -320,7 +260,7 @@ class ManiSkillLeRobotEnv(gym.Env):
 
     @staticmethod
     def _make_maniskill_env(cfg: ManiSkillEnvConfig, render_mode: str | None):
-        import mani_skill.envs  # noqa: F401  (registers the tasks with gymnasium)
+        import_simulator("mani_skill.envs", "mani-skill")  # registers the tasks with gymnasium
 
         kwargs = dict(cfg.gym_kwargs)
         kwargs["render_mode"] = render_mode
@@ -387,21 +327,16 @@ class ManiSkillLeRobotEnv(gym.Env):
             for cam in self.cfg.camera_names:
                 data = ms_obs["sensor_data"][cam]
                 pixels[cam] = np.ascontiguousarray(_np(data["rgb"]).astype(np.uint8))
-                if self.cfg.use_depth:
-                    pixels[f"{cam}_depth"] = self._depth_to_uint8(_np(data["depth"]))
+                if self.cfg.use_depth:  # ManiSkill's depth is int16 millimetres, HxWx1
+                    metres = _np(data["depth"]).astype(np.float32) / 1000.0
+                    pixels[f"{cam}_depth"] = depth_to_uint8(metres, self.cfg.depth_max_m)
             obs["pixels"] = pixels
         return obs
-
-    def _depth_to_uint8(self, depth_mm: np.ndarray) -> np.ndarray:
-        """ManiSkill depth (int16 millimetres, HxWx1) -> uint8 HxWx3 over [0, depth_max_m]."""
-        metres = depth_mm.astype(np.float32) / 1000.0
-        scaled = np.clip(metres / self.cfg.depth_max_m, 0.0, 1.0) * 255.0
-        return np.ascontiguousarray(np.repeat(np.rint(scaled).astype(np.uint8), 3, axis=-1))
 
     # -- gym API ---------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self._elapsed = 0
+        self._start_episode()
         # ManiSkill understands only its own reset options; drop LeRobot's (e.g. lerobot_new_rollout)
         ms_options = {k: v for k, v in (options or {}).items() if k in ("env_idx", "reconfigure")}
         ms_obs, ms_info = self._env.reset(seed=seed, options=ms_options)
@@ -412,12 +347,9 @@ class ManiSkillLeRobotEnv(gym.Env):
         if not np.all(np.isfinite(action)):
             raise ValueError(f"action contains NaN/inf: {action}")
         ms_obs, reward, _terminated, _truncated, ms_info = self._env.step(action[None])
-        self._elapsed += 1
         info = self._info(ms_info)
-        terminated = bool(info["is_success"]) and self.cfg.terminate_on_success
-        if "fail" in ms_info:
-            terminated = terminated or bool(_np(ms_info["fail"]))
-        truncated = self._elapsed >= self._max_episode_steps and not terminated
+        failed = "fail" in ms_info and bool(_np(ms_info["fail"]))
+        terminated, truncated = self._end_of_step(bool(info["is_success"]), failed)
         return self._observation(ms_obs), float(_np(reward)), terminated, truncated, info
 
     @staticmethod

@@ -40,12 +40,13 @@ import os
 from dataclasses import dataclass, field
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.configs import PolicyFeature
 from lerobot.envs.configs import EnvConfig
-from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+
+from lerobot_histat.envs.base import OBS_TYPES, SimEnv, SimEnvConfigMixin, check_choice, name_list
+from lerobot_histat.envs.base import depth_to_uint8, import_simulator
 
 logger = logging.getLogger(__name__)
 
@@ -98,9 +99,7 @@ def _robosuite():
         os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     # robosuite logs a warning about a missing private macro file at import; it is harmless.
     logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
-    import robosuite
-
-    return robosuite
+    return import_simulator("robosuite", "robosuite")
 
 
 def registered_tasks() -> list[str]:
@@ -170,7 +169,7 @@ def _seeded_global_numpy(seed: int):
 
 @EnvConfig.register_subclass("robosuite")
 @dataclass
-class RobosuiteEnvConfig(EnvConfig):
+class RobosuiteEnvConfig(SimEnvConfigMixin, EnvConfig):
     """robosuite task as a LeRobot env (``--env.type=robosuite --env.task=Lift --env.robot=UR5e``)."""
 
     task: str = "Lift"
@@ -193,24 +192,18 @@ class RobosuiteEnvConfig(EnvConfig):
     features_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self):
-        if self.robot not in ROBOT_DIMS:
-            raise ValueError(f"unknown robot {self.robot!r}; valid choices: {', '.join(ROBOT_DIMS)}")
-        if self.control_mode not in CONTROL_MODES:
-            raise ValueError(
-                f"unknown control_mode {self.control_mode!r}; valid choices: {', '.join(CONTROL_MODES)}"
-            )
+        check_choice("robot", self.robot, ROBOT_DIMS)
+        check_choice("control_mode", self.control_mode, CONTROL_MODES)
         if self.control_mode == "IK_POSE" and self.robot not in IK_ROBOTS:
             valid = [m for m in CONTROL_MODES if m != "IK_POSE"]
             raise ValueError(
                 f"robosuite's IK_POSE controller does not support {self.robot}; valid choices: {', '.join(valid)}"
             )
-        if self.obs_type not in ("state", "pixels_agent_pos"):
-            raise ValueError(f"unknown obs_type {self.obs_type!r}; valid choices: state, pixels_agent_pos")
-        if isinstance(self.camera_names, str):  # allow "--env.camera_names=a,b" style input
-            self.camera_names = [c.strip() for c in self.camera_names.split(",") if c.strip()]
+        check_choice("obs_type", self.obs_type, OBS_TYPES)
+        self.camera_names = name_list(self.camera_names)
         validate_task(self.task)
         if self.task in KNOWN_OBJECT_STATE_DIMS:  # other tasks' cameras are checked on the built model
-            self._check_cameras(TABLETOP_CAMERAS)
+            self.check_cameras(TABLETOP_CAMERAS)
         if self.obs_type == "pixels_agent_pos" and not self.camera_names:
             raise ValueError("obs_type='pixels_agent_pos' needs at least one camera in camera_names")
         if self.episode_length is None:
@@ -221,20 +214,10 @@ class RobosuiteEnvConfig(EnvConfig):
         if self.depth_max_m <= 0:
             raise ValueError(f"depth_max_m must be > 0 (metres), got {self.depth_max_m}")
 
-        gripper_dims, joints = ROBOT_DIMS[self.robot]
-        self.features = {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(self.action_dim,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(3 + 4 + gripper_dims + joints,)),
-            "environment_state": PolicyFeature(type=FeatureType.ENV, shape=(self.object_state_dim,)),
-        }
-        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE, "environment_state": OBS_ENV_STATE}
-        if self.obs_type == "pixels_agent_pos":
-            shape = (self.observation_height, self.observation_width, 3)
-            for key in self.image_keys:
-                self.features[f"pixels/{key}"] = PolicyFeature(type=FeatureType.VISUAL, shape=shape)
-                self.features_map[f"pixels/{key}"] = f"{OBS_IMAGES}.{key}"
+        self.declare_features(self.action_dim, self.agent_pos_dim, self.object_state_dim)
 
-    def _check_cameras(self, valid: tuple[str, ...] | list[str]) -> None:
+    def check_cameras(self, valid: tuple[str, ...] | list[str]) -> None:
+        """``ValueError`` naming the valid cameras unless every camera (and the render camera) is one."""
         bad = [c for c in self.camera_names + [self.render_camera] if c not in valid]
         if bad:
             raise ValueError(
@@ -242,12 +225,9 @@ class RobosuiteEnvConfig(EnvConfig):
             )
 
     @property
-    def image_keys(self) -> list[str]:
-        """Keys under ``pixels``: each camera, then ``<cam>_depth`` per camera when ``use_depth``."""
-        keys = list(self.camera_names)
-        if self.use_depth:
-            keys += [f"{c}_depth" for c in self.camera_names]
-        return keys
+    def agent_pos_dim(self) -> int:
+        gripper_dims, joints = ROBOT_DIMS[self.robot]
+        return 3 + 4 + gripper_dims + joints
 
     @property
     def action_dim(self) -> int:
@@ -272,60 +252,21 @@ class RobosuiteEnvConfig(EnvConfig):
         """One LeRobot-convention env (not vectorised) for recorders and scripted experts."""
         return RobosuiteEnv(self, render_mode=render_mode)
 
-    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        """``{"robosuite": {0: VectorEnv}}`` for lerobot-eval (same shape as LeRobot's default)."""
-        if n_envs < 1:
-            raise ValueError(f"n_envs must be >= 1, got {n_envs}")
-        factory = functools.partial(_make_env, self, self.render_mode)
-        fns = [factory for _ in range(n_envs)]
-        if use_async_envs and n_envs > 1:
-            # forkserver: workers start clean instead of inheriting a GL context through fork().
-            vec = gym.vector.AsyncVectorEnv(
-                fns, context="forkserver", autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
-            )
-        else:
-            vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-        return {self.type: {0: vec}}
 
-
-def _make_env(cfg: RobosuiteEnvConfig, render_mode: str | None) -> RobosuiteEnv:
-    """Module-level factory so that AsyncVectorEnv can pickle it."""
-    return RobosuiteEnv(cfg, render_mode=render_mode)
-
-
-class RobosuiteEnv(gym.Env):
+class RobosuiteEnv(SimEnv):
     """One robosuite env behind LeRobot's observation / info conventions (see module docstring).
 
     The simulator is built on first use (reset/step/render), so that vector-env workers create
     their own GL contexts.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
-
     def __init__(self, cfg: RobosuiteEnvConfig, render_mode: str | None = "rgb_array"):
-        super().__init__()
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
-        self.cfg = cfg
-        self.render_mode = render_mode
-        self.task = cfg.task
-        self.task_description = cfg.task_description
-        self.metadata = {"render_modes": ["rgb_array"], "render_fps": cfg.fps}
-        self._max_episode_steps = int(cfg.episode_length)  # lerobot-eval reads this via env.call
+        action_space = spaces.Box(-1.0, 1.0, shape=(cfg.action_dim,), dtype=np.float32)
+        super().__init__(cfg, cfg.task_description, render_mode, cfg.agent_pos_dim, cfg.object_state_dim,
+                         action_space)
         self._env: Any = None
-        self._elapsed = 0
-
-        obs_spaces: dict[str, spaces.Space] = {
-            key: spaces.Box(-np.inf, np.inf, shape=cfg.features[key].shape, dtype=np.float32)
-            for key in ("agent_pos", "environment_state")
-        }
-        if cfg.obs_type == "pixels_agent_pos":
-            img = (cfg.observation_height, cfg.observation_width, 3)
-            obs_spaces["pixels"] = spaces.Dict(
-                {k: spaces.Box(0, 255, shape=img, dtype=np.uint8) for k in cfg.image_keys}
-            )
-        self.observation_space = spaces.Dict(obs_spaces)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(cfg.action_dim,), dtype=np.float32)
 
     # -- simulator -------------------------------------------------------------------------
     @property
@@ -383,7 +324,7 @@ class RobosuiteEnv(gym.Env):
             )
         valid = tuple(env.sim.model.camera_names)
         try:
-            cfg._check_cameras(valid)
+            cfg.check_cameras(valid)
         except ValueError:
             env.close()
             raise
@@ -402,17 +343,16 @@ class RobosuiteEnv(gym.Env):
                 # OpenGL's origin is bottom-left: flip rows so that images are upright.
                 pixels[cam] = np.ascontiguousarray(raw[f"{cam}_image"][::-1])
                 if cfg.use_depth:
-                    pixels[f"{cam}_depth"] = self._depth_to_uint8(raw[f"{cam}_depth"][::-1])
+                    pixels[f"{cam}_depth"] = self._depth_image(raw[f"{cam}_depth"][::-1])
             obs["pixels"] = pixels
         return obs
 
-    def _depth_to_uint8(self, depth: np.ndarray) -> np.ndarray:
+    def _depth_image(self, normalised: np.ndarray) -> np.ndarray:
+        """robosuite's normalised [0, 1] depth buffer -> metres -> our uint8 depth image."""
         from robosuite.utils.camera_utils import get_real_depth_map
 
-        metres = get_real_depth_map(self.sim_env.sim, np.clip(depth, 0.0, 1.0))
-        scaled = np.clip(metres / self.cfg.depth_max_m, 0.0, 1.0) * 255.0
-        d8 = np.round(scaled).astype(np.uint8)
-        return np.ascontiguousarray(np.repeat(d8.reshape(d8.shape[0], d8.shape[1], 1), 3, axis=2))
+        metres = get_real_depth_map(self.sim_env.sim, np.clip(normalised, 0.0, 1.0))
+        return depth_to_uint8(metres, self.cfg.depth_max_m)
 
     # -- gym API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -422,7 +362,7 @@ class RobosuiteEnv(gym.Env):
         # always gives the same scene, and unseeded resets continue that sequence.
         with _seeded_global_numpy(int(self.np_random.integers(2**31 - 1))):
             raw = env.reset()
-        self._elapsed = 0
+        self._start_episode()
         return self._format_obs(raw), {"is_success": False}
 
     def step(self, action: np.ndarray):
@@ -435,10 +375,8 @@ class RobosuiteEnv(gym.Env):
                 f"({self.cfg.control_mode} for {self.cfg.robot})"
             )
         raw, reward, _, _ = self._env.step(np.clip(action, -1.0, 1.0))
-        self._elapsed += 1
         success = bool(self._env._check_success())
-        terminated = success and self.cfg.terminate_on_success
-        truncated = self._elapsed >= self._max_episode_steps and not terminated
+        terminated, truncated = self._end_of_step(success)
         info = {"is_success": success}
         return self._format_obs(raw), float(reward), terminated, truncated, info
 

@@ -35,13 +35,20 @@ def register_expert(cls: type[ScriptedExpert]) -> type[ScriptedExpert]:
     return cls
 
 
+def registered_experts() -> list[tuple[str, str]]:
+    """The ``(env_type, task)`` pairs that have a scripted expert, sorted."""
+    import lerobot_histat.experts  # noqa: F401  (registers all experts)
+
+    return sorted(_EXPERTS)
+
+
 def make_expert(env_type: str, task: str, **kwargs) -> ScriptedExpert:
     import lerobot_histat.experts  # noqa: F401  (registers all experts)
 
     try:
         return _EXPERTS[(env_type, task)](**kwargs)
     except KeyError:
-        known = ", ".join(f"{e}:{t}" for e, t in sorted(_EXPERTS))
+        known = ", ".join(f"{e}:{t}" for e, t in registered_experts())
         raise ValueError(
             f"no scripted expert for env type {env_type!r}, task {task!r}; experts exist for: {known}. "
             "For other tasks, bring your own demonstrations (lerobot-histat-convert for HDF5 files)."

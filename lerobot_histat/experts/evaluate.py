@@ -30,6 +30,7 @@ from lerobot.envs.configs import EnvConfig
 from tqdm import tqdm
 
 import lerobot_histat.envs  # noqa: F401  (registers our env types before draccus parses --env.type)
+from lerobot_histat.compat import EVAL_STEP_LIMIT_ATTRIBUTE
 
 logger = logging.getLogger(__name__)
 
@@ -50,7 +51,7 @@ def run_expert_episode(env, expert, seed: int, rng: np.random.Generator | None =
     rng = np.random.default_rng(seed) if rng is None else rng
     env.reset(seed=seed)
     expert.reset(env, rng)
-    limit = max_steps or getattr(env, "_max_episode_steps", None) or 1000
+    limit = max_steps or getattr(env, EVAL_STEP_LIMIT_ATTRIBUTE, None) or 1000
     success, steps = False, 0
     for steps in range(1, limit + 1):
         _, _, terminated, truncated, info = env.step(expert.act(env))

@@ -1,0 +1,214 @@
+"""The one seam between lerobot-histat and LeRobot's internals.
+
+Everything here leans on something LeRobot does not promise: a private name, the import binding a
+LeRobot module reads a function through, or the workaround of a LeRobot bug. It was written for
+lerobot 0.6.x (tested with 0.6.1). ``tests/test_compat.py`` exercises each piece against the installed
+LeRobot, so a release that changes one of them fails there, and at run time the error names the LeRobot
+version, the missing name and the fix.
+
+=====================================  ==========================================================
+piece                                  what it relies on (used by)
+=====================================  ==========================================================
+:func:`resume_dataset`                 ``lerobot.datasets.dataset_metadata.load_episodes``, the
+                                       binding ``LeRobotDatasetMetadata`` loads episodes through
+                                       (recorder checkpoints, ``datasets/recording/writer.py``)
+:func:`video_decoder_cache`            ``lerobot.datasets.video_utils._default_decoder_cache``
+                                       (cleared after compaction, ``recording/compaction.py``)
+:func:`fix_aggregated_file_indices`    the ``meta/episodes/{chunk,file}_index`` columns that
+                                       lerobot 0.6.1's ``aggregate_datasets`` copies unchanged
+                                       (``recording/compaction.py``)
+:data:`EVAL_STEP_LIMIT_ATTRIBUTE`      ``lerobot-eval``'s rollout reads ``env._max_episode_steps``
+                                       from each env (our env types set it, ``envs/base.py``)
+=====================================  ==========================================================
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import importlib
+import importlib.metadata
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from packaging.version import InvalidVersion, Version
+
+#: The LeRobot release series this module was written for, and the release it was tested with.
+SUPPORTED_SERIES = (0, 6)
+TESTED_VERSION = "0.6.1"
+#: The attribute lerobot-eval's ``rollout`` reads the step limit from (``env.call(...)``).
+EVAL_STEP_LIMIT_ATTRIBUTE = "_max_episode_steps"
+
+_FIX = (
+    f"Install the LeRobot release lerobot-histat was tested with: `pip install 'lerobot=={TESTED_VERSION}'` "
+    "(or `pip install -c constraints.txt -e .` in a checkout), or report this message to the lerobot-histat "
+    "maintainers so that lerobot_histat/compat.py can be updated."
+)
+
+
+class LeRobotCompatError(RuntimeError):
+    """The installed LeRobot lacks an internal that lerobot-histat relies on."""
+
+
+class LeRobotVersionWarning(UserWarning):
+    """The installed LeRobot is outside the release series lerobot-histat was written for."""
+
+
+# -- the version guard ------------------------------------------------------------------------------------
+def installed_lerobot_version() -> str:
+    try:
+        return importlib.metadata.version("lerobot")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def is_supported_version(version: str) -> bool:
+    try:
+        return Version(version).release[:2] == SUPPORTED_SERIES
+    except InvalidVersion:
+        return False
+
+
+def version_problem(version: str | None = None) -> str | None:
+    """What is wrong with LeRobot ``version`` (default: the installed one); None when it is supported."""
+    version = installed_lerobot_version() if version is None else version
+    if is_supported_version(version):
+        return None
+    series = ".".join(map(str, SUPPORTED_SERIES))
+    return (
+        f"lerobot {version} is installed, but lerobot-histat was written for lerobot {series}.x and uses "
+        f"some of its internals (lerobot_histat/compat.py). {_FIX}"
+    )
+
+
+def missing_internal_error(name: str, version: str | None = None) -> LeRobotCompatError:
+    """The error for a LeRobot internal ``name`` that is not there (or no longer behaves as expected)."""
+    version = installed_lerobot_version() if version is None else version
+    series = ".".join(map(str, SUPPORTED_SERIES))
+    return LeRobotCompatError(
+        f"lerobot {version} has no {name}, which lerobot-histat relies on (written for lerobot {series}.x, "
+        f"tested with {TESTED_VERSION}). {_FIX}"
+    )
+
+
+def require(module_name: str, attribute: str) -> Any:
+    """``module_name.attribute`` of LeRobot, or :class:`LeRobotCompatError` naming what is missing."""
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError:
+        raise missing_internal_error(f"module {module_name}") from None
+    try:
+        return getattr(module, attribute)
+    except AttributeError:
+        raise missing_internal_error(f"{module_name}.{attribute}") from None
+
+
+def warn_if_unsupported_version() -> None:
+    problem = version_problem()
+    if problem is not None:
+        warnings.warn(problem, LeRobotVersionWarning, stacklevel=2)
+
+
+warn_if_unsupported_version()
+
+
+# -- resuming a dataset quickly -----------------------------------------------------------------------------
+#: parquet file -> ((size, mtime_ns), its table without stats/* columns); unchanged files are read once.
+_EPISODE_TABLES: dict[str, tuple[tuple[int, int], Any]] = {}
+
+
+def read_episode_metadata(local_dir: Path):
+    """Drop-in for ``lerobot.datasets.io_utils.load_episodes``: the same rows and columns (no ``stats/*``)
+    as an in-memory ``datasets.Dataset``, reading each unchanged file once per process."""
+    import datasets
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from datasets.table import InMemoryTable
+
+    paths = sorted((Path(local_dir) / "meta" / "episodes").glob("*/*.parquet"))
+    if not paths:
+        raise FileNotFoundError(f"no episode metadata under {local_dir}/meta/episodes")
+    tables = []
+    digest = hashlib.sha256()
+    for path in paths:
+        st = path.stat()
+        key = (st.st_size, st.st_mtime_ns)
+        digest.update(f"{path}:{key}".encode())
+        hit = _EPISODE_TABLES.get(str(path))
+        if hit is None or hit[0] != key:
+            table = pq.read_table(path)
+            table = table.select([c for c in table.column_names if not c.startswith("stats/")])
+            hit = _EPISODE_TABLES[str(path)] = (key, table)
+        tables.append(hit[1])
+    table = pa.concat_tables(tables, promote_options="default").combine_chunks()
+    # An explicit fingerprint: without one `datasets` pickles the whole table to hash it (seconds).
+    return datasets.Dataset(InMemoryTable(table), fingerprint=digest.hexdigest()[:32])
+
+
+@contextlib.contextmanager
+def _attribute_replaced(owner: Any, name: str, value: Any) -> Iterator[None]:
+    original = getattr(owner, name)
+    setattr(owner, name, value)
+    try:
+        yield
+    finally:
+        setattr(owner, name, original)
+
+
+def resume_dataset(repo_id: str, root: Path, **resume_kwargs):
+    """``LeRobotDataset.resume(repo_id, root=root, ...)``, with episode metadata read by
+    :func:`read_episode_metadata`.
+
+    Why: LeRobot's resume reloads all episode metadata through ``datasets.Dataset.from_parquet``, which
+    builds an on-disk cache each time: seconds per call with a few hundred one-episode files, i.e.
+    quadratic over a recording that checkpoints every episode. The same rows read with pyarrow take
+    milliseconds. LeRobot offers no hook, so the function is swapped where ``LeRobotDatasetMetadata``
+    looks it up (``lerobot.datasets.dataset_metadata.load_episodes``) for the duration of the call.
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    metadata_module = importlib.import_module("lerobot.datasets.dataset_metadata")
+    require("lerobot.datasets.dataset_metadata", "load_episodes")
+    with _attribute_replaced(metadata_module, "load_episodes", read_episode_metadata):
+        return LeRobotDataset.resume(repo_id, root=root, **resume_kwargs)
+
+
+# -- the video decoder cache -------------------------------------------------------------------------------
+def video_decoder_cache():
+    """LeRobot's process-wide video decoder cache (keyed by video path), which must be cleared when the
+    files at those paths are replaced (compaction): it would keep decoding the old videos."""
+    cache = require("lerobot.datasets.video_utils", "_default_decoder_cache")
+    if not callable(getattr(cache, "clear", None)):
+        raise missing_internal_error("lerobot.datasets.video_utils._default_decoder_cache.clear()")
+    return cache
+
+
+# -- aggregate_datasets' episode file indices ---------------------------------------------------------
+EPISODE_FILE_INDEX_COLUMNS = ("meta/episodes/chunk_index", "meta/episodes/file_index")
+
+
+def fix_aggregated_file_indices(root: Path) -> None:
+    """Make the ``meta/episodes/{chunk,file}_index`` columns name the file each row is in.
+
+    lerobot 0.6.1's ``aggregate_datasets`` copies these two columns from the source unchanged, so after
+    packing they point at files that do not exist, and a later aggregate (our next compaction) fails.
+    Rewriting them with the right values is harmless where LeRobot already got them right.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    for path in sorted((Path(root) / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
+        values = {
+            EPISODE_FILE_INDEX_COLUMNS[0]: int(path.parent.name.removeprefix("chunk-")),
+            EPISODE_FILE_INDEX_COLUMNS[1]: int(path.stem.removeprefix("file-")),
+        }
+        table = pq.read_table(path)
+        for name, value in values.items():
+            i = table.schema.get_field_index(name)
+            if i < 0:
+                raise missing_internal_error(f"column {name!r} in the episode metadata ({path})")
+            column = pa.array([value] * table.num_rows, type=table.schema.field(name).type)
+            table = table.set_column(i, name, column)
+        pq.write_table(table, path)

@@ -1,0 +1,196 @@
+"""Every piece of ``lerobot_histat/compat.py`` against the installed LeRobot, and the version guard.
+
+When a LeRobot release moves one of the internals we rely on, the failure shows up here, one test per
+piece, instead of deep inside a recording.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from lerobot_histat import compat
+
+STATE_FEATURES = {
+    "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
+    "action": {"dtype": "float32", "shape": (2,), "names": ["dx", "dy"]},
+}
+VIDEO_FEATURES = {
+    **STATE_FEATURES,
+    "observation.images.cam": {"dtype": "video", "shape": (64, 64, 3), "names": ["height", "width", "channels"]},
+}
+
+
+def _add_episode(ds, episode: int, n_frames: int = 4) -> None:
+    for t in range(n_frames):
+        frame = {
+            "observation.state": np.array([episode, t], np.float32),
+            "action": np.array([t, -t], np.float32),
+            "task": f"task {episode % 2}",
+        }
+        if "observation.images.cam" in ds.features:
+            frame["observation.images.cam"] = np.full((64, 64, 3), 40 * t, np.uint8)
+        ds.add_frame(frame)
+    ds.save_episode()
+
+
+def _write_dataset(root: Path, n_episodes: int, features: dict = STATE_FEATURES):
+    """A dataset with one file per episode, written the way the recorder does (finalize + resume)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset.create("local/compat", fps=10, features=features, root=root, use_videos=True)
+    for episode in range(n_episodes):
+        if episode:
+            ds = LeRobotDataset.resume("local/compat", root=root)
+        _add_episode(ds, episode)
+        ds.finalize()
+    return root
+
+
+# -- the version guard ---------------------------------------------------------------------------------
+def test_installed_lerobot_is_the_supported_series():
+    assert compat.installed_lerobot_version().startswith("0.6.")
+    assert compat.version_problem() is None
+
+
+@pytest.mark.parametrize("version", ["0.6.0", "0.6.1", "0.6.7.dev0"])
+def test_every_0_6_release_is_supported(version):
+    assert compat.version_problem(version) is None
+
+
+@pytest.mark.parametrize("version", ["0.7.0", "0.5.2", "1.0.0", "not-a-version"])
+def test_version_guard_names_the_version_the_range_and_the_fix(version):
+    message = compat.version_problem(version)
+    assert message is not None
+    assert f"lerobot {version} is installed" in message
+    assert "0.6.x" in message
+    assert "pip install 'lerobot==0.6.1'" in message and "report" in message
+
+
+def test_unsupported_version_warns_once_at_use(monkeypatch):
+    monkeypatch.setattr(compat, "installed_lerobot_version", lambda: "0.7.0")
+    with pytest.warns(compat.LeRobotVersionWarning, match="lerobot 0.7.0 is installed"):
+        compat.warn_if_unsupported_version()
+
+
+def test_missing_internal_names_lerobot_version_the_name_and_the_fix():
+    with pytest.raises(compat.LeRobotCompatError) as err:
+        compat.require("lerobot.datasets.video_utils", "_no_such_cache")
+    text = str(err.value)
+    assert f"lerobot {compat.installed_lerobot_version()} has no lerobot.datasets.video_utils._no_such_cache" in text
+    assert "pip install 'lerobot==0.6.1'" in text
+    with pytest.raises(compat.LeRobotCompatError, match="has no module lerobot.no_such_module"):
+        compat.require("lerobot.no_such_module", "anything")
+
+
+# -- resume_dataset ----------------------------------------------------------------------------------
+def test_episode_reader_gives_lerobots_rows_and_columns(tmp_path):
+    from lerobot.datasets.io_utils import load_episodes
+
+    root = _write_dataset(tmp_path / "ds", n_episodes=3)
+    assert len(list((root / "meta" / "episodes").glob("*/*.parquet"))) == 3, "one metadata file per episode"
+    ours = compat.read_episode_metadata(root).to_pandas()
+    lerobots = load_episodes(root).to_pandas()
+    assert list(ours.columns) == list(lerobots.columns) and not any(c.startswith("stats/") for c in ours)
+    assert len(ours) == 3
+    for column in ("episode_index", "length", "dataset_from_index", "dataset_to_index",
+                   "data/chunk_index", "data/file_index"):
+        np.testing.assert_array_equal(ours[column].to_numpy(), lerobots[column].to_numpy())
+    assert [list(t) for t in ours["tasks"]] == [list(t) for t in lerobots["tasks"]]
+
+
+def test_resume_dataset_reads_episodes_through_our_reader_and_restores_lerobot(tmp_path, monkeypatch):
+    from lerobot.datasets import dataset_metadata, io_utils
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = _write_dataset(tmp_path / "ds", n_episodes=2)
+    calls = []
+    reader = compat.read_episode_metadata
+
+    def counting_reader(local_dir):
+        calls.append(Path(local_dir))
+        return reader(local_dir)
+
+    monkeypatch.setattr(compat, "read_episode_metadata", counting_reader)
+    ds = compat.resume_dataset("local/compat", root=root)
+    assert calls == [root], "LeRobotDatasetMetadata no longer loads episodes through dataset_metadata.load_episodes"
+    assert dataset_metadata.load_episodes is io_utils.load_episodes, "LeRobot's own loader must be put back"
+    assert ds.meta.total_episodes == 2
+    _add_episode(ds, 2)
+    ds.finalize()
+    back = LeRobotDataset("local/compat", root=root)
+    assert back.num_episodes == 3 and len(back) == 12
+
+
+def test_resume_dataset_without_lerobots_binding_fails_clearly(tmp_path, monkeypatch):
+    from lerobot.datasets import dataset_metadata
+
+    root = _write_dataset(tmp_path / "ds", n_episodes=1)
+    monkeypatch.delattr(dataset_metadata, "load_episodes")
+    with pytest.raises(compat.LeRobotCompatError, match="lerobot.datasets.dataset_metadata.load_episodes"):
+        compat.resume_dataset("local/compat", root=root)
+
+
+# -- video_decoder_cache -----------------------------------------------------------------------------
+def test_video_decoder_cache_is_the_one_lerobot_decodes_through(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = _write_dataset(tmp_path / "vid", n_episodes=1, features=VIDEO_FEATURES)
+    cache = compat.video_decoder_cache()
+    cache.clear()
+    ds = LeRobotDataset("local/compat", root=root, video_backend="torchcodec")
+    assert tuple(ds[1]["observation.images.cam"].shape) == (3, 64, 64)
+    assert cache.size() >= 1, "LeRobot no longer decodes through video_utils._default_decoder_cache"
+    cache.clear()
+    assert cache.size() == 0
+
+
+# -- fix_aggregated_file_indices ---------------------------------------------------------------------------
+def _episode_file_indices(root: Path) -> list[tuple[tuple[int, int], tuple[int, int]]]:
+    """(the file a row is in, the file its meta/episodes/{chunk,file}_index name) for every row."""
+    rows = []
+    for path in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
+        here = (int(path.parent.name.removeprefix("chunk-")), int(path.stem.removeprefix("file-")))
+        table = pq.read_table(path, columns=list(compat.EPISODE_FILE_INDEX_COLUMNS)).to_pydict()
+        rows += [(here, named) for named in zip(*table.values())]
+    return rows
+
+
+def test_aggregated_file_indices_name_the_files_and_a_second_aggregate_works(tmp_path):
+    from lerobot.datasets.aggregate import aggregate_datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = _write_dataset(tmp_path / "ds", n_episodes=3)
+    packed = tmp_path / "packed"
+    aggregate_datasets(["local/compat"], "local/compat", roots=[root], aggr_root=packed)
+    compat.fix_aggregated_file_indices(packed)
+    rows = _episode_file_indices(packed)
+    assert len(rows) == 3 and all(here == named for here, named in rows)
+    again = tmp_path / "again"
+    aggregate_datasets(["local/compat"], "local/compat", roots=[packed], aggr_root=again)
+    ds = LeRobotDataset("local/compat", root=again)
+    assert ds.num_episodes == 3 and len(ds) == 12
+
+
+def test_fix_aggregated_file_indices_refuses_metadata_without_the_columns(tmp_path):
+    path = tmp_path / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    path.parent.mkdir(parents=True)
+    pq.write_table(pa.table({"episode_index": [0]}), path)
+    with pytest.raises(compat.LeRobotCompatError, match="column 'meta/episodes/chunk_index'"):
+        compat.fix_aggregated_file_indices(tmp_path)
+
+
+# -- EVAL_STEP_LIMIT_ATTRIBUTE -----------------------------------------------------------------------------
+def test_lerobot_eval_reads_the_step_limit_attribute_our_envs_set():
+    lerobot_eval = importlib.import_module("lerobot.scripts.lerobot_eval")
+    source = inspect.getsource(lerobot_eval.rollout)
+    assert f'env.call("{compat.EVAL_STEP_LIMIT_ATTRIBUTE}")' in source, (
+        "lerobot-eval's rollout no longer reads the step limit from env._max_episode_steps; "
+        "update lerobot_histat/compat.py and envs/base.py"
+    )
