@@ -20,9 +20,9 @@ Run: ``.venv/bin/python benchmarks/tokenizer_speed.py`` (``--quick`` for a smoke
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
-import math
 import os
 import platform
 import statistics
@@ -34,6 +34,9 @@ from pathlib import Path
 from _machine import cpu_model  # benchmarks/_machine.py (the script's own folder is on sys.path)
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from synthetic_data import smooth_trajectories  # noqa: E402  (tests/synthetic_data.py)
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -118,18 +121,6 @@ def gemm_rate(m: int, k: int, n: int, warmup: int, repeats: int) -> dict[str, fl
     return {"shape": f"({m}x{k})@({k}x{n})", "gflops": flops / t["median_s"] / 1e9, **t}
 
 
-def smooth_actions(n_seq: int, length: int, dim: int, seed: int) -> torch.Tensor:
-    """Smooth synthetic trajectories (sums of slow sines), like normalised arm actions."""
-    g = torch.Generator().manual_seed(seed)
-    t = torch.linspace(0, 1, length)[None, :, None]
-    out = torch.zeros(n_seq, length, dim)
-    for _ in range(2):
-        freq = torch.rand(n_seq, 1, dim, generator=g) * 1.5 + 0.2
-        phase = torch.rand(n_seq, 1, dim, generator=g) * 2 * math.pi
-        out += (torch.rand(n_seq, 1, dim, generator=g) * 0.5 + 0.1) * torch.sin(2 * math.pi * freq * t + phase)
-    return out
-
-
 def machine_info() -> dict[str, object]:
     cpu = cpu_model("unknown")
     return {
@@ -149,8 +140,10 @@ def machine_info() -> dict[str, object]:
 # -- per-tokenizer benchmark ------------------------------------------------------------------------
 def build(name: str, action_dim: int, seq_len: int, fit_data: tuple[torch.Tensor, torch.Tensor]):
     torch.manual_seed(0)
-    cfg = TokenizerConfig.get_choice_class(name)(action_dim=action_dim, seq_len=seq_len)
-    tok = make_tokenizer(cfg)
+    cls = TokenizerConfig.get_choice_class(name)
+    # Only chunk tokenizers (FAST) have a chunk length; the others encode each action on its own.
+    kw = {"seq_len": seq_len} if "seq_len" in {f.name for f in dataclasses.fields(cls)} else {}
+    tok = make_tokenizer(cls(action_dim=action_dim, **kw))
     if tok.requires_fit:
         tok.fit(*fit_data)
     return tok
@@ -244,10 +237,10 @@ def run_once(args: argparse.Namespace, threads: int, warmup: int, repeats: int) 
     """All measurements with ``threads`` torch threads: GEMM rates, every tokenizer, both targets."""
     pair_repeats = args.pair_repeats if args.pair_repeats is not None else 3 * repeats
     b, s, d = args.batch, args.seq_len, args.action_dim
-    acts = smooth_actions(b, s, d, seed=0)
+    acts = smooth_trajectories(b, s, d, seed=0)
     ts = torch.linspace(0, 1, s).expand(b, s).contiguous()
     n_ep, ep_len = (40, 100) if args.quick else (200, 200)
-    fit_acts = smooth_actions(n_ep, ep_len, d, seed=1).reshape(-1, d)
+    fit_acts = smooth_trajectories(n_ep, ep_len, d, seed=1).reshape(-1, d)
     fit_data = (fit_acts, torch.arange(n_ep).repeat_interleave(ep_len))
 
     torch.set_num_threads(threads)

@@ -199,3 +199,28 @@ def _pad(x: np.ndarray, n: int) -> np.ndarray:
     out = np.zeros(n, dtype=np.float32)
     out[: min(n, len(x))] = x[:n]
     return out
+
+
+def smooth_trajectories(n: int, length: int, dim: int = 7, seed: int = 0, n_sines: int = 2,
+                        amplitude: tuple[float, float] = (0.1, 0.6)):
+    """Smooth, bounded trajectories ``(n, length, dim)`` float32, like normalised arm actions.
+
+    Each dimension is a sum of ``n_sines`` slow sines over ``t in [0, 1]``: frequency in [0.2, 1.7]
+    cycles, random phase, amplitude uniform in ``amplitude``; everything from
+    ``torch.Generator().manual_seed(seed)``.
+    """
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    t = torch.linspace(0, 1, length)[None, :, None]
+    out = torch.zeros(n, length, dim)
+    lo, hi = amplitude
+    for _ in range(n_sines):
+        freq = torch.rand(n, 1, dim, generator=g) * 1.5 + 0.2
+        phase = torch.rand(n, 1, dim, generator=g) * 2 * np.pi
+        amp = torch.rand(n, 1, dim, generator=g) * (hi - lo) + lo
+        out += amp * torch.sin(2 * np.pi * freq * t + phase)
+    return out
+
+
+__all__ += ["smooth_trajectories"]

@@ -8,7 +8,9 @@ Bounds used (derived, not measured):
   coefficient error vector of one dimension has L2 norm <= ``sqrt(S) * 0.5 / scale``; the orthonormal
   inverse DCT preserves L2 norms, so the chunk error along time (and hence every single element) is
   bounded by the same number in the normalised [-1, 1] space, times ``(q_high - q_low) / 2`` after
-  un-normalising. It holds for actions inside the fitted quantile range (outside, FAST clips).
+  un-normalising. It holds for chunks whose coefficients lie in the fitted alphabet, which includes
+  every chunk inside the fitted quantile range. Values outside that range are not clipped (as FAST's
+  reference processor); ``test_fast_round_trip_matches_reference_with_out_of_range_values``.
 """
 
 from __future__ import annotations
@@ -20,25 +22,19 @@ import numpy as np
 import pytest
 import scipy.fft
 import torch
+from synthetic_data import smooth_trajectories
 
 from lerobot_histat.tokenizers import TokenizerInputError
 from lerobot_histat.tokenizers.binning import BinningConfig, BinningTokenizer
-from lerobot_histat.tokenizers.fast import CHAR_OFFSET, FASTConfig, FASTTokenizer
+from lerobot_histat.tokenizers.fast import FASTConfig, FASTTokenizer
 from lerobot_histat.tokenizers.mlp import MLPConfig, MLPTokenizer
 
 D, S = 7, 16
 
 
 def smooth_episodes(n_ep: int, length: int, seed: int = 0) -> torch.Tensor:
-    """Smooth 7-d trajectories ``(n_ep, length, D)``: a few slow sines per dimension."""
-    g = torch.Generator().manual_seed(seed)
-    t = torch.linspace(0, 1, length)[None, :, None]
-    out = torch.zeros(n_ep, length, D)
-    for _ in range(2):
-        freq = torch.rand(n_ep, 1, D, generator=g) * 1.5 + 0.2
-        phase = torch.rand(n_ep, 1, D, generator=g) * 2 * math.pi
-        out += (torch.rand(n_ep, 1, D, generator=g) * 0.5 + 0.1) * torch.sin(2 * math.pi * freq * t + phase)
-    return out
+    """Smooth 7-d trajectories ``(n_ep, length, D)``: two slow sines per dimension."""
+    return smooth_trajectories(n_ep, length, D, seed=seed)
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +55,7 @@ def in_fast_range(tok: FASTTokenizer, x: torch.Tensor) -> torch.Tensor:
 
 # -- binning ----------------------------------------------------------------------------------------
 def test_binning_round_trip_within_half_bin(train_episodes):
-    tok = BinningTokenizer(BinningConfig(action_dim=D, seq_len=S))
+    tok = BinningTokenizer(BinningConfig(action_dim=D))
     tok.fit(train_episodes.reshape(-1, D))
     x = torch.minimum(torch.maximum(smooth_episodes(32, S, seed=7), tok.action_min), tok.action_max)
     out = tok(x)
@@ -108,8 +104,40 @@ def test_fast_coefficients_match_scipy_dct_low_frequencies_first(fast):
     np.testing.assert_array_equal(q.numpy(), ref)
     # The BPE input string lists the k=0 coefficient of every dimension first, then k=1, ...
     chars = fast._to_strings(q.reshape(3, -1).numpy())[0]
-    first = [ord(ch) - CHAR_OFFSET - fast.config.coeff_max for ch in chars[:D]]
-    assert first == ref[0, 0].astype(int).tolist()
+    assert chars[:D] == "".join(fast.coefficient_char(int(v)) for v in ref[0, 0])
+    assert chars[D:2 * D] == "".join(fast.coefficient_char(int(v)) for v in ref[0, 1])
+
+
+def _reference_fast_round_trip(windows: np.ndarray, q_low: np.ndarray, q_high: np.ndarray,
+                               scale: float) -> np.ndarray:
+    """FAST's reference quantisation of chunks ``(..., S, D)``: quantile-normalise (no clipping),
+    orthonormal DCT-II along time, x scale, round, then the inverse of each step."""
+    norm = 2 * (windows - q_low) / (q_high - q_low) - 1
+    q = np.round(scipy.fft.dct(norm, axis=-2, norm="ortho") * scale)
+    return (scipy.fft.idct(q / scale, axis=-2, norm="ortho") + 1) / 2 * (q_high - q_low) + q_low
+
+
+def test_fast_round_trip_matches_reference_with_out_of_range_values(fast):
+    """Held-out smooth trajectories have ~2.5% of their normalised values outside [-1, 1] (the 1st/99th
+    percentile range). FAST's round-trip error over all their chunks must be no worse than the reference
+    algorithm's. Before this test, FAST clipped normalised values to [-1, 1]: its MSE here was 5.05e-4
+    against the reference's 1.98e-4 (2.5x), all of it from chunks with clipped values."""
+    x = smooth_episodes(40, 80, seed=41)
+    n = x.shape[1] - S + 1  # chunks that fit inside the sequence
+    windows = np.stack([x.numpy()[:, i:i + S] for i in range(n)], axis=1)  # (B, n, S, D)
+    lo, hi, scale = fast.q_low.numpy(), fast.q_high.numpy(), fast.config.scale
+    norm = 2 * (windows - lo) / (hi - lo) - 1
+    assert (np.abs(norm) > 1).mean() > 0.01  # the data does exercise out-of-range values
+    with torch.no_grad():
+        codes = fast(x).codes[:, :n]
+        ours = fast.decode_chunks(codes.reshape(-1, codes.shape[-1])).reshape(windows.shape).numpy()
+    mse_ours = float(((ours - windows) ** 2).mean())
+    mse_ref = float(((_reference_fast_round_trip(windows, lo, hi, scale) - windows) ** 2).mean())
+    assert mse_ours <= mse_ref * (1 + 1e-4), (mse_ours, mse_ref)
+    # Clipping (the old behaviour) is measurably worse on this data, so the test can tell them apart.
+    clipped = (np.clip(norm, -1, 1) + 1) / 2 * (hi - lo) + lo
+    mse_clipped = float(((_reference_fast_round_trip(clipped, lo, hi, scale) - windows) ** 2).mean())
+    assert mse_clipped > 2 * mse_ref, (mse_clipped, mse_ref)
 
 
 def test_fast_round_trip_within_rounding_bound(fast):
@@ -129,13 +157,15 @@ def test_fast_round_trip_within_rounding_bound(fast):
 
 
 def test_fast_vocabulary_is_learned_and_compresses(fast, train_episodes):
-    c = fast.config
     vocab = fast.bpe.get_vocab()
-    n_merges = len(vocab) - c.alphabet_size
+    n_merges = len(vocab) - fast.alphabet_size
     assert n_merges > 100, f"only {n_merges} merges learned"
     assert max(len(tok) for tok in vocab) > 1
-    # Every possible coefficient is in the alphabet, so no input can hit an unknown character.
-    assert all(chr(CHAR_OFFSET + i) in vocab for i in range(c.alphabet_size))
+    # Every coefficient of the alphabet is a token, so no (clamped) input can hit an unknown character;
+    # the alphabet covers at least every chunk inside the quantile range.
+    low, high = fast.coeff_range.tolist()
+    assert low <= -fast.config.coeff_max and high >= fast.config.coeff_max
+    assert all(fast.coefficient_char(v) in vocab for v in range(low, high + 1))
     out = fast(smooth_episodes(64, 2 * S, seed=13))
     assert out.metrics["compression_ratio"] > 1.5, out.metrics
     assert (out.codes >= 0).sum(-1).max() <= fast.max_tokens
@@ -201,10 +231,10 @@ def test_fast_fit_keeps_chunks_inside_episodes():
     tok = FASTTokenizer(FASTConfig(action_dim=D, seq_len=S, low_quantile=0.0, high_quantile=1.0))
     tok.fit(a, torch.arange(2).repeat_interleave(40))
     vocab = tok.bpe.get_vocab()
-    zero = chr(CHAR_OFFSET + tok.config.coeff_max)
+    dc = round(10 * math.sqrt(S))  # DCT-II (ortho) of a constant +-1 chunk: DC = +-sqrt(S), x scale 10
     merged = [t for t in vocab if len(t) > 1]
     # Every learned merge is built from chunk strings [DC, 0, 0, ...]: only DC = +-40 and zeros.
-    allowed = {zero, chr(CHAR_OFFSET), chr(CHAR_OFFSET + 2 * tok.config.coeff_max)}
+    allowed = {tok.coefficient_char(v) for v in (0, dc, -dc)}
     assert merged and all(set(t) <= allowed for t in merged)
 
 
@@ -259,3 +289,25 @@ def test_fast_failed_fit_keeps_previous_state(fast, train_episodes, monkeypatch)
     assert all(torch.equal(before[k], after[k]) for k in before)
     x = smooth_episodes(2, S, seed=31)
     assert torch.equal(tok(x).codes, fast(x).codes)
+
+
+def test_fast_alphabet_is_fitted_and_old_states_still_load():
+    # All training values inside the quantile range: the alphabet is the in-range bound [-40, 40].
+    a = smooth_episodes(10, 40, seed=3).reshape(-1, D)
+    cfg = FASTConfig(action_dim=D, seq_len=S, low_quantile=0.0, high_quantile=1.0)
+    tok = FASTTokenizer(cfg)
+    tok.fit(a)
+    assert tok.coeff_range.tolist() == [-cfg.coeff_max, cfg.coeff_max]
+    # A state saved before the alphabet was a buffer (no `coeff_range`) loads strictly, same codes.
+    old_state = {k: v for k, v in tok.state_dict().items() if k != "coeff_range"}
+    fresh = FASTTokenizer(cfg)
+    fresh.load_state_dict(old_state)
+    x = smooth_episodes(3, S, seed=5)
+    assert torch.equal(fresh(x).codes, tok(x).codes)
+    # Outliers far beyond the 1st-99th percentiles widen the alphabet past a small vocabulary: refused.
+    spiky = torch.randn(2000, D, generator=torch.Generator().manual_seed(0))
+    spiky[::40] *= 30
+    small = FASTTokenizer(FASTConfig(action_dim=D, seq_len=S, vocab_size=100))
+    with pytest.raises(TokenizerInputError, match="vocab_size=100"):
+        small.fit(spiky)
+    assert not small.is_fitted

@@ -1,4 +1,5 @@
-"""Least-energy smoothness: lower is smoother, scale invariant, episodes are not bridged."""
+"""Least-energy smoothness: 0 for a straight constant-speed path, grows with jerkiness and with how
+often a quantised path jumps, invariant to scale / rotation / embedding dimension, episodes not bridged."""
 
 import math
 
@@ -14,30 +15,59 @@ def _circle(n: int = 200, turns: float = 1.0) -> torch.Tensor:
     return torch.stack([torch.cos(s), torch.sin(s), 0.1 * s], 1)
 
 
+def _two_code_path(n: int, run: int, dim: int = 16, seed: int = 0) -> torch.Tensor:
+    """A quantised path: two code vectors, switching every ``run`` steps."""
+    codes = torch.randn(2, dim, generator=torch.Generator().manual_seed(seed))
+    return codes[(torch.arange(n) // run) % 2]
+
+
 def test_straight_line_scores_zero_and_jitter_scores_higher():
-    t = torch.linspace(0, 1, 300)[:, None]
-    line = t * torch.randn(1, 16)
-    assert least_energy_smoothness(line) == pytest.approx(0.0, abs=1e-9)
+    t = torch.linspace(0, 1, 300, dtype=torch.float64)[:, None]
+    v = torch.randn(1, 16, dtype=torch.float64)
+    assert least_energy_smoothness(t * v) == pytest.approx(0.0, abs=1e-20)
+    # Constant speed matters: the same straight line traversed with a changing speed costs energy
+    # (z = t^3 v: d2 z = 6 t h^2 v, about 2e-8 here).
+    assert least_energy_smoothness(t.pow(3) * v) > 1e-9
     smooth = least_energy_smoothness(_circle())
     g = torch.Generator().manual_seed(0)
     jittery = least_energy_smoothness(_circle() + 0.05 * torch.randn(200, 3, generator=g))
     noise = least_energy_smoothness(torch.randn(2000, 8, generator=g))
-    assert 0 < smooth < 0.01 < jittery
-    assert noise == pytest.approx(3.0, rel=0.1)  # i.i.d. noise: E||d2||^2 / E||d1||^2 = 6/2
-    # The discrete energy tracks the squared turning angle per step for a constant-speed curve.
-    s = torch.linspace(0, 2 * math.pi, 101)
-    circle2d = torch.stack([torch.cos(s), torch.sin(s)], 1)
-    step_angle = 2 * math.pi / 100
-    assert least_energy_smoothness(circle2d) == pytest.approx(step_angle ** 2, rel=0.02)
+    assert 0 < smooth < 1e-4 < jittery < noise
+    assert noise == pytest.approx(6.0, rel=0.1)  # i.i.d. noise: E||d2||^2 / E||z - mean||^2 = 6
+    # A circle of radius r with step angle theta: ||d2 z|| = 2 r (1 - cos theta), spread r^2 per point.
+    s = torch.linspace(0, 2 * math.pi, 101)[:-1]
+    circle2d = 3.0 * torch.stack([torch.cos(s), torch.sin(s)], 1)
+    theta = 2 * math.pi / 100
+    expected = (2 * (1 - math.cos(theta))) ** 2 * 98 / 100  # 98 second differences over 100 points
+    assert least_energy_smoothness(circle2d) == pytest.approx(expected, rel=1e-6)
 
 
-def test_scale_translation_rotation_invariance():
+def test_quantised_paths_score_by_how_often_they_jump():
+    n = 300
+    two_jumps = least_energy_smoothness(_two_code_path(n, run=100))
+    every_other_step = least_energy_smoothness(_two_code_path(n, run=2))
+    assert two_jumps < 0.1 < 3.0 < every_other_step
+    # Monotone in the jump rate, and ~8 J / N for J jumps (equal time on each code, jumps >= 2 apart).
+    scores = [least_energy_smoothness(_two_code_path(n, run=r)) for r in (150, 50, 10, 5, 2)]
+    assert scores == sorted(scores)
+    assert least_energy_smoothness(_two_code_path(n, run=10)) == pytest.approx(8 * 29 / n, rel=0.05)
+    # The old form (sum ||d2||^2 / sum ||d1||^2) gave about 2 for every one of these.
+    assert every_other_step > 20 * two_jumps
+
+
+def test_scale_translation_rotation_and_dimension_invariance():
     g = torch.Generator().manual_seed(1)
     z = _circle() + 0.02 * torch.randn(200, 3, generator=g)
     q, _ = torch.linalg.qr(torch.randn(3, 3, generator=g))
     ref = least_energy_smoothness(z)
     assert least_energy_smoothness(37.0 * z) == pytest.approx(ref, rel=1e-6)
     assert least_energy_smoothness(z @ q + 5.0) == pytest.approx(ref, rel=1e-6)
+    # Embedding dimension: orthonormal map into 24-d, extra constant dims, repeated dims.
+    wide, _ = torch.linalg.qr(torch.randn(24, 3, generator=g, dtype=torch.float64))
+    assert least_energy_smoothness(z.double() @ wide.T) == pytest.approx(ref, rel=1e-6)
+    constant_dims = torch.full((200, 5), 2.0)
+    assert least_energy_smoothness(torch.cat([z, constant_dims], 1)) == pytest.approx(ref, rel=1e-6)
+    assert least_energy_smoothness(torch.cat([z, z], 1)) == pytest.approx(ref, rel=1e-6)
 
 
 def test_episodes_are_not_bridged_and_bad_input_raises():
@@ -60,5 +90,11 @@ def test_tokenizer_smoothness_runs_on_histat():
     actions = torch.cat([torch.sin(3 * s + k) for k in range(7)], 1)
     ep = (torch.arange(120) >= 70).long()
     score = tokenizer_smoothness(tok, actions, ep, n=100)
-    assert 0.0 <= score <= 4.0
+    assert 0.0 <= score <= 16.0
+    # The same as scoring the embeddings of each episode by hand: episodes encoded and scored apart.
+    tok.eval()
+    with torch.no_grad():
+        emb = torch.cat([tok.encode(actions[None, :70])[0], tok.encode(actions[None, 70:100])[0]])
+    assert score == pytest.approx(least_energy_smoothness(emb, ep[:100]), rel=1e-9)
+    tok.train()
     assert tok.training  # restores the mode it found

@@ -1,12 +1,12 @@
 """The contract every action tokenizer keeps, checked for all seven registered names.
 
-Each test is parametrised over the seven tokenizer names of the paper. A name whose module cannot be
-imported yet (the VQ family is written in parallel) is skipped with the import error as the reason;
-once the package imports, every name must be registered and every test runs.
+Each test is parametrised over the seven tokenizer names of the paper; every name must be registered
+(a package that does not import fails here, it is not skipped).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
@@ -15,40 +15,37 @@ import draccus
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
+from synthetic_data import smooth_trajectories
 from torch.utils.flop_counter import FlopCounterMode
+
+import lerobot_histat.tokenizers as T
 
 NAMES = ["histat", "lipvq", "vq", "lfq", "fast", "bin", "mlp"]
 # Tokenizers whose own loss trains parameters (bin and FAST only have embedding tables that the
 # policy's loss trains; their own loss is a 0-tensor with a graph path).
 SELF_SUPERVISED = {"histat", "lipvq", "vq", "lfq", "mlp"}
+# Tokenizers that read whole chunks and so have a chunk length `seq_len` (= their min_seq_len); all
+# others encode each action on its own and take whatever length the policy hands over.
+CHUNKED = {"fast"}
 B, S, D = 4, 16, 7
 
 
-try:
-    import lerobot_histat.tokenizers as T
-
-    IMPORT_ERROR: str | None = None
-except ImportError as e:  # a module of the package does not exist yet
-    T = None
-    IMPORT_ERROR = f"lerobot_histat.tokenizers does not import yet: {e!r}"
-
-
 def config_class(name: str):
-    if T is None:
-        pytest.skip(IMPORT_ERROR)
     if name not in T.REGISTRY:
         pytest.fail(f"tokenizer {name!r} is not registered; REGISTRY has {sorted(T.REGISTRY)}")
     return T.TokenizerConfig.get_choice_class(name)
 
 
+def make_config(name: str, **kw):
+    """Config for ``name`` with action_dim D (and chunk length S where the tokenizer has one)."""
+    if name in CHUNKED:
+        kw.setdefault("seq_len", S)
+    return config_class(name)(action_dim=D, **kw)
+
+
 def smooth_actions(n_seq: int, length: int, seed: int = 0) -> torch.Tensor:
-    """Smooth, bounded 7-d trajectories ``(n_seq, length, D)`` (sums of slow sines, like arm motion)."""
-    g = torch.Generator().manual_seed(seed)
-    t = torch.linspace(0, 1, length)[None, :, None]
-    freq = torch.rand(n_seq, 1, D, generator=g) * 1.5 + 0.2
-    phase = torch.rand(n_seq, 1, D, generator=g) * 2 * math.pi
-    amp = torch.rand(n_seq, 1, D, generator=g) * 0.8 + 0.2
-    return amp * torch.sin(2 * math.pi * freq * t + phase)
+    """Smooth, bounded 7-d trajectories ``(n_seq, length, D)`` (one slow sine per dimension)."""
+    return smooth_trajectories(n_seq, length, D, seed=seed, n_sines=1, amplitude=(0.2, 1.0))
 
 
 def timestamps_for(actions: torch.Tensor) -> torch.Tensor:
@@ -62,8 +59,7 @@ def build(name: str, fit: bool = True):
     """A fresh tokenizer (seeded init); fitted ones are fitted once per session and the fitted
     state is loaded into later instances (fitting FAST's BPE is the slow part)."""
     torch.manual_seed(0)
-    cfg = config_class(name)(action_dim=D, seq_len=S)
-    tok = T.make_tokenizer(cfg)
+    tok = T.make_tokenizer(make_config(name))
     if fit and tok.requires_fit:
         if name not in _FITTED:
             episodes = smooth_actions(40, 60, seed=1)
@@ -163,7 +159,7 @@ def test_safetensors_round_trip(name, batch, tmp_path):
     save_file({k: v.contiguous() for k, v in tok.state_dict().items()}, str(path))
 
     torch.manual_seed(123)  # a different init, so equality can only come from the loaded weights
-    fresh = T.make_tokenizer(type(tok.config)(action_dim=D, seq_len=S)).eval()
+    fresh = T.make_tokenizer(make_config(name)).eval()
     if tok.requires_fit:
         assert not fresh.is_fitted
     fresh.load_state_dict(load_file(str(path)), strict=True)
@@ -185,8 +181,8 @@ def test_draccus_choice_and_json_round_trip(name, tmp_path):
     class Holder:
         tokenizer: T.TokenizerConfig = field(default_factory=default)
 
-    cfg = draccus.parse(Holder, args=[f"--tokenizer.type={name}", "--tokenizer.seq_len=30"])
-    assert type(cfg.tokenizer) is T.REGISTRY[name].config_class and cfg.tokenizer.seq_len == 30
+    cfg = draccus.parse(Holder, args=[f"--tokenizer.type={name}", "--tokenizer.action_dim=5"])
+    assert type(cfg.tokenizer) is T.REGISTRY[name].config_class and cfg.tokenizer.action_dim == 5
     # The policy config is saved as JSON by LeRobot (draccus.dump) and read back with draccus.parse.
     encoded = json.loads(json.dumps(draccus.encode(cfg)))
     assert encoded["tokenizer"]["type"] == name
@@ -196,6 +192,46 @@ def test_draccus_choice_and_json_round_trip(name, tmp_path):
         draccus.dump(cfg, f, indent=2)
     with draccus.config_type("json"):
         assert draccus.parse(Holder, config_path=str(path), args=[]) == cfg
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_seq_len_is_an_option_only_of_chunk_tokenizers(name):
+    """The paper's S is the length of the chunks the policy hands over (--policy.chunk_size); only a
+    tokenizer that reads whole chunks (FAST) has a seq_len, and there it is its min_seq_len."""
+    cls = config_class(name)
+    has = "seq_len" in {f.name for f in dataclasses.fields(cls)}
+    assert has == (name in CHUNKED)
+    default = T.TokenizerConfig.get_choice_class("histat")
+
+    @dataclass
+    class Holder:
+        tokenizer: T.TokenizerConfig = field(default_factory=default)
+
+    args = [f"--tokenizer.type={name}", "--tokenizer.seq_len=30"]
+    if name in CHUNKED:
+        cfg = draccus.parse(Holder, args=args)
+        assert cfg.tokenizer.seq_len == 30 and cfg.tokenizer.min_seq_len == 30
+    else:
+        # Refused with "unrecognized arguments" (argparse exits) or "fields `seq_len` are not valid".
+        with pytest.raises((SystemExit, draccus.utils.DecodingError)):
+            draccus.parse(Holder, args=args)
+        with pytest.raises(TypeError, match="seq_len"):
+            cls(seq_len=30)
+        assert cls().min_seq_len == 1
+
+
+def test_fast_seq_len_is_its_chunk_length():
+    cfg = make_config("fast", seq_len=30)
+    tok = T.make_tokenizer(cfg)
+    assert tok.min_seq_len == cfg.min_seq_len == 30
+    episodes = smooth_actions(20, 60, seed=1)
+    tok.fit(episodes.reshape(-1, D), torch.arange(20).repeat_interleave(60))
+    acts = smooth_actions(2, 30, seed=4)
+    out = tok(acts, timestamps_for(acts))
+    assert out.codes.shape == (2, 30, 30 * D)  # one chunk of 30 actions per position
+    assert tok.decode_chunks(out.codes[:, 0]).shape == (2, 30, D)
+    with pytest.raises(T.TokenizerInputError, match="shorter than the 30 actions"):
+        tok(acts[:, :29], timestamps_for(acts[:, :29]))
 
 
 def test_draccus_selects_fast_with_vocab_size():

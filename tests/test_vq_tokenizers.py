@@ -308,3 +308,40 @@ def test_fused_commit_codebook_losses_match_the_stop_gradient_formulas(weighted)
     got = torch.autograd.grad((quantized * probe).sum() + 3 * commit + 5 * codebook, [x, q])
     want = torch.autograd.grad((ref_q * probe).sum() + 3 * ref_c + 5 * ref_b, [x, q])
     assert all(torch.allclose(a, b) for a, b in zip(got, want))
+
+
+# -- loss assembly ------------------------------------------------------------------------------------
+# Non-default weights, all different, so a weight applied to the wrong term shows.
+WEIGHTED = {
+    "histat": (HiSTATConfig(lambda_vq=0.3, lambda_spat=0.7, lambda_temp=0.05, lambda_reg=0.01),
+               lambda L: 0.3 * (L["commit_z"] + L["codebook_z"] + L["commit_a"] + L["codebook_a"])
+               + 0.7 * L["spat"] + 0.05 * L["temp"] + 0.01 * (L["reg_z"] + L["reg_a"])),
+    "lipvq": (LipVQConfig(beta=0.4, lambda_reg=0.01),
+              lambda L: L["spat"] + 0.4 * (L["commit"] + L["codebook"]) + 0.01 * L["reg"]),
+    "vq": (VQConfig(beta=0.4), lambda L: L["spat"] + 0.4 * (L["commit"] + L["codebook"])),
+    "lfq": (LFQConfig(beta=0.4, entropy_weight=0.2, n_bits=6),
+            lambda L: L["spat"] + 0.4 * L["commit"] + 0.2 * L["entropy"]),
+}
+
+
+@pytest.mark.parametrize("name", list(WEIGHTED))
+def test_loss_is_the_weighted_sum_of_the_named_terms(name):
+    cfg, expected = WEIGHTED[name]
+    torch.manual_seed(0)
+    tok = make_tokenizer(cfg)
+    x, t = _batch()
+    out = tok(x, t)
+    torch.testing.assert_close(out.loss, expected(out.losses), rtol=1e-6, atol=0)
+
+
+def test_quantizers_own_their_loss_weights():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(64, 6, generator=g)
+    vq = VectorQuantizer(6, 8, commit_weight=0.3, codebook_weight=0.7, init="batch")
+    out = vq(x)
+    assert set(out.losses) == {"commit", "codebook"}
+    torch.testing.assert_close(out.loss, 0.3 * out.losses["commit"] + 0.7 * out.losses["codebook"])
+    lfq = LookupFreeQuantizer(6, commit_weight=0.3, entropy_weight=0.2)
+    out = lfq(x)
+    assert set(out.losses) == {"commit", "entropy"}
+    torch.testing.assert_close(out.loss, 0.3 * out.losses["commit"] + 0.2 * out.losses["entropy"])

@@ -1,28 +1,41 @@
-"""Least-energy smoothness of a latent trajectory (after Horn 1983, "The curve of least energy").
+r"""Least-energy smoothness of a latent trajectory (after Horn 1983, "The curve of least energy").
 
-Horn's energy of a curve is the integral of its squared curvature, ``E = \\int kappa(s)^2 ds``; the
-smoothest curve between two points (a straight line) has ``E = 0``. For a discrete trajectory of
-latent vectors ``z_1 .. z_N`` (one per control step) we use the second-difference form
+The paper scores a tokenizer by "the energy required to traverse" the trajectory of its latents over
+N = 500 consecutive actions (lower = smoother) and gives no formula; this is ours. Think of a unit
+point mass that must visit latent ``z_t`` at control step ``t``. Between steps it moves with velocity
+``z_{t+1} - z_t``; at step ``t`` it must be pushed with the impulse ``z_{t+1} - 2 z_t + z_{t-1}``. The
+energy spent pushing it, ``sum_t ||z_{t+1} - 2 z_t + z_{t-1}||^2``, is the discrete bending energy
+``\int ||z''||^2 dt`` that a cubic spline minimises; along a path traversed at constant speed ``v``,
+``||z''|| = kappa v^2``, so it is Horn's ``\int kappa^2 ds`` up to the speed. A straight path at
+constant speed needs none. To compare tokenizers whose latents have different scales, the energy is
+measured in units of the trajectory's own spread::
 
-    S = sum_t ||z_{t+1} - 2 z_t + z_{t-1}||^2  /  sum_t ||z_{t+1} - z_t||^2
+    S = sum_e sum_{t=2}^{N_e - 1} ||z_{t+1} - 2 z_t + z_{t-1}||^2
+        / sum_e sum_{t=1}^{N_e} ||z_t - mean_e(z)||^2
 
-(numerator over t = 2..N-1, denominator over t = 1..N-1, both summed over all episode segments).
+with both sums running over the episodes ``e`` separately (never across an episode boundary) and the
+mean taken per episode.
 
-Why this form:
+Properties:
 
-- For a curve sampled at constant speed with step ``h``, ``z_{t+1} - 2 z_t + z_{t-1} ~ kappa h^2 n``
-  and ``||z_{t+1} - z_t|| ~ h``, so ``S ~ mean_t (kappa_t h)^2 = mean_t theta_t^2``: the mean squared
-  turning angle per step, i.e. Horn's discrete energy ``sum theta_t^2 / h`` per unit of arc length,
-  made dimensionless. Unlike the turning-angle form it stays defined when consecutive latents are
-  equal (a VQ tokenizer emits the same code for several steps), where turning angles are not.
-- It is invariant to scaling (``z -> a z``), translation and rotation of the latent space, so
-  tokenizers with latents of different magnitude and dimension compare fairly.
-- It also charges changes of *speed* (tangential acceleration), which is what jitter in a
-  control-rate latent sequence is.
-- It is bounded: ``0 <= S <= 4``. A straight line at constant speed scores 0; i.i.d. noise scores
-  about 3; a piecewise-constant sequence with isolated jumps about 2; an alternating sequence 4.
+- ``S = 0`` exactly for a straight, constant-speed path (and, by convention, for a constant one).
+- Scale, translation and rotation invariant (``z -> a Q z + b``): both sums are quadratic in the
+  centred latents. Dimension invariant in the sense that matters for comparing tokenizers: a ratio of
+  squared norms does not change when the path is embedded isometrically in more dimensions (extra
+  constant or zero dimensions, an orthonormal map into a larger space) or when dimensions are
+  repeated (``z -> [z, z]``); it is the spread-weighted average of the per-dimension scores, so the
+  latent width alone neither helps nor hurts.
+- Jerkiness raises it: i.i.d. noise scores about 6 (``E||d2 z||^2 = 6 sigma^2`` per dimension); a
+  circle sampled with step angle ``theta`` scores ``(2 (1 - cos theta))^2 ~ theta^4``.
+- It counts how often a quantised path jumps: a path that switches between two codes, spending equal
+  time on each, with jumps at least two steps apart, scores ``8 J / N`` for ``J`` jumps in ``N``
+  steps (2 jumps in 500 steps: 0.03; a jump every other step: 4). The previous form
+  ``sum ||d2 z||^2 / sum ||d z||^2`` scored about 2 for *every* piecewise-constant path, however
+  rarely it jumped, and could never exceed 4.
+- Bounded: ``0 <= S <= 16`` (the second-difference operator has norm at most 4); the maximum is a
+  path alternating between two points at every step.
 
-Lower is smoother. A constant trajectory (no motion at all) scores 0 by convention.
+Lower is smoother.
 """
 
 from __future__ import annotations
@@ -48,11 +61,11 @@ def _segments(n: int, episode_index: Tensor | None) -> list[tuple[int, int]]:
 
 
 def _energy_terms(z: Tensor) -> tuple[float, float]:
+    """``(sum ||d2 z||^2, sum ||z - mean z||^2)`` of one episode segment ``(n, D)``."""
     if z.shape[0] < 3:
         return 0.0, 0.0
-    d1 = z[1:] - z[:-1]
-    d2 = d1[1:] - d1[:-1]
-    return float(d2.pow(2).sum()), float(d1.pow(2).sum())
+    d2 = z[2:] - 2 * z[1:-1] + z[:-2]
+    return float(d2.pow(2).sum()), float((z - z.mean(0)).pow(2).sum())
 
 
 def least_energy_smoothness(latents: Tensor, episode_index: Tensor | None = None) -> float:
@@ -70,23 +83,23 @@ def least_energy_smoothness(latents: Tensor, episode_index: Tensor | None = None
     z = latents.detach().double()
     if not torch.isfinite(z).all():
         raise ValueError("latents contain NaN or inf")
-    num = den = 0.0
+    energy = spread = 0.0
     for start, end in _segments(z.shape[0], episode_index):
-        a, b = _energy_terms(z[start:end])
-        num, den = num + a, den + b
-    return 0.0 if den == 0.0 else num / den
+        e, v = _energy_terms(z[start:end])
+        energy, spread = energy + e, spread + v
+    return 0.0 if spread == 0.0 else energy / spread
 
 
 @torch.no_grad()
-def tokenizer_smoothness(tokenizer, actions: Tensor, episode_index: Tensor | None = None, n: int = 500,
-                         timestamps: Tensor | None = None) -> float:
-    """Encode the first ``n`` of ``actions`` ``(N, action_dim)`` (consecutive steps of episodes, in
-    order) with ``tokenizer.encode`` and score the trajectory of their embeddings with
-    :func:`least_energy_smoothness`, one segment per episode.
+def tokenizer_latents(tokenizer, actions: Tensor, episode_index: Tensor | None = None, n: int = 500,
+                      timestamps: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Embeddings ``(M, embedding_dim)`` of the first ``n`` of ``actions`` ``(N, action_dim)``
+    (consecutive steps of episodes, in order) and their episode segment ids ``(M,)``.
 
-    Each episode segment is encoded as one sequence ``(1, L, action_dim)`` so chunk-based tokenizers
-    see whole runs of the episode; ``timestamps`` ``(N,)`` (normalised episode time) are passed along
-    when given. Segments shorter than the tokenizer's ``min_seq_len`` are skipped.
+    Each episode segment is encoded as one sequence ``(1, L, action_dim)`` with ``tokenizer.encode``
+    (in eval mode, restored after) so chunk-based tokenizers see whole runs of the episode;
+    ``timestamps`` ``(N,)`` (normalised episode time) are passed along when given. Segments shorter
+    than the tokenizer's ``min_seq_len`` (or than 3 steps) are skipped.
     """
     if actions.ndim != 2:
         raise ValueError(f"actions must be (N, action_dim) consecutive steps, got {tuple(actions.shape)}")
@@ -106,6 +119,13 @@ def tokenizer_smoothness(tokenizer, actions: Tensor, episode_index: Tensor | Non
             ep_ids.append(torch.full((end - start,), k))
         if not pieces:
             raise ValueError("no episode segment is long enough to score; pass more consecutive actions")
-        return least_energy_smoothness(torch.cat(pieces), torch.cat(ep_ids))
+        return torch.cat(pieces), torch.cat(ep_ids)
     finally:
         tokenizer.train(was_training)
+
+
+def tokenizer_smoothness(tokenizer, actions: Tensor, episode_index: Tensor | None = None, n: int = 500,
+                         timestamps: Tensor | None = None) -> float:
+    """:func:`least_energy_smoothness` of the embeddings :func:`tokenizer_latents` returns: the first
+    ``n`` actions, one segment per episode (never bridged)."""
+    return least_energy_smoothness(*tokenizer_latents(tokenizer, actions, episode_index, n, timestamps))

@@ -15,6 +15,14 @@ normalised timestamps ``(B, S)`` in [0, 1], and gets back a :class:`TokenizerOut
 Tokenizer configs are draccus choices, so ``--policy.tokenizer.type=histat|lipvq|vq|lfq|fast|bin|mlp``
 selects one on the LeRobot command line. All learned and fitted state lives in the module's
 ``state_dict`` (parameters and buffers), so it is saved in the policy's safetensors file.
+
+Sequence length. The paper's ``S`` (IV-A: S = 16 on RoboCasa, S = 30 on ManiSkill) is the length of
+the action chunks in its ``(B*S) x D`` batches, and HiST-AT, LipVQ-VAE, VQ-VAE, LFQ-VAE, MLP and binning
+encode every row of that matrix on its own (eq. 3 and after work per action). So ``S`` is not a
+tokenizer setting: it is whatever length the *policy* hands over (ICRT's windows, ACT's
+``--policy.chunk_size``), and the config has no ``seq_len`` for these tokenizers. Only a tokenizer that
+really reads whole chunks has one: FAST's ``seq_len`` is its DCT chunk length, and its ``min_seq_len``.
+HiST-AT's ``timestamp_mode="chunk"`` uses each action's position in the sequence it is given.
 """
 
 from __future__ import annotations
@@ -33,8 +41,6 @@ class TokenizerConfig(draccus.ChoiceRegistry, abc.ABC):
     """Fields every tokenizer shares. ``action_dim`` is filled in by the policy from the dataset."""
 
     action_dim: int = 7
-    # Length of the action sequences the tokenizer is trained on (the paper's S).
-    seq_len: int = 16
 
     #: True for tokenizers whose embeddings only the policy loss can train (their own loss, if any,
     #: trains at most a probe decoder): ICRT's MLP encoder, binning, FAST. The policy never detaches them.
@@ -69,14 +75,17 @@ class ActionTokenizer(nn.Module, abc.ABC):
     """Base class. Subclasses set ``config_class`` and implement ``forward``/``encode``/``decode``."""
 
     config_class: type[TokenizerConfig]
-    # Shortest sequence the tokenizer accepts (FAST needs whole chunks; per-action tokenizers need 1).
-    min_seq_len: int = 1
     # Tokenizers with dataset-fitted state (binning, FAST) set this and implement ``fit``.
     requires_fit: bool = False
 
     def __init__(self, config: TokenizerConfig):
         super().__init__()
         self.config = config
+
+    @property
+    def min_seq_len(self) -> int:
+        """Shortest sequence the tokenizer accepts; the config says it (one source for both)."""
+        return self.config.min_seq_len
 
     # -- what the policy needs to know -------------------------------------------------------------
     @property
@@ -149,6 +158,24 @@ class ActionTokenizer(nn.Module, abc.ABC):
             raise TokenizerInputError(
                 f"{name}: used before fitting; call tokenizer.fit(actions) on training actions first "
                 "(the policy does this from its dataset when it is created)."
+            )
+
+
+def check_codes(name: str, codes: Tensor, n_levels: int, sizes: tuple[int, ...]) -> None:
+    """Validate a ``(B, S, n_levels)`` long code tensor before decoding it (``sizes``: codes per level)."""
+    if not isinstance(codes, Tensor) or codes.ndim != 3 or codes.shape[-1] != n_levels:
+        shape = tuple(codes.shape) if isinstance(codes, Tensor) else type(codes).__name__
+        raise TokenizerInputError(f"{name}.decode expects codes of shape (batch, seq_len, {n_levels}), got "
+                                  f"{shape}; pass the `codes` that forward() returned.")
+    if codes.dtype.is_floating_point:
+        raise TokenizerInputError(f"{name}.decode expects integer codes, got {codes.dtype}; pass `codes`, "
+                                  "not `embeddings`.")
+    for level, size in enumerate(sizes):
+        c = codes[..., level]
+        if c.numel() and (c.min() < 0 or c.max() >= size):
+            raise TokenizerInputError(
+                f"{name}.decode: level-{level} codes must lie in [0, {size}), got "
+                f"[{int(c.min())}, {int(c.max())}]; were they made by another tokenizer?"
             )
 
 

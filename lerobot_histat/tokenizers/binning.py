@@ -26,7 +26,7 @@ from torch import Tensor, nn
 
 from lerobot_histat.tokenizers import register_tokenizer
 from lerobot_histat.tokenizers.base import ActionTokenizer, TokenizerConfig, TokenizerInputError, TokenizerOutput
-from lerobot_histat.tokenizers.layers import reduce_rows, valid_weights
+from lerobot_histat.tokenizers.losses import reduce_rows, valid_weights
 
 logger = logging.getLogger(__name__)
 
@@ -44,7 +44,7 @@ class BinningConfig(TokenizerConfig):
     def __post_init__(self) -> None:
         if self.n_bins < 2:
             raise ValueError(f"BinningConfig.n_bins must be >= 2, got {self.n_bins}")
-        for name in ("action_dim", "seq_len", "embed_dim"):
+        for name in ("action_dim", "embed_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"BinningConfig.{name} must be >= 1, got {getattr(self, name)}")
 

@@ -1,17 +1,28 @@
 """FAST action tokenizer (Pertsch et al. 2025): DCT of action chunks + byte-pair encoding.
 
-Per action chunk of ``seq_len`` actions:
+Per action chunk of ``seq_len`` actions (``seq_len`` is the DCT chunk length, FAST's time horizon, and
+the one tokenizer setting that is a sequence length: see :mod:`~lerobot_histat.tokenizers.base`):
 
-1. normalise each dimension to [-1, 1] with the 1st/99th percentiles fitted on the training actions,
-   clipping values outside;
+1. normalise each dimension so that its 1st/99th percentiles, fitted on the training actions, map to
+   -1 / +1. Values beyond are *not* clipped: FAST normalises with quantiles and its processor
+   (``physical-intelligence/fast``, ``processing_action_tokenizer.py``) transforms whatever it is
+   given; clipping the ~2% of values outside the range tripled the round-trip error of smooth
+   trajectories (``tests/test_discrete_tokenizers.py``);
 2. DCT-II along time, orthonormal, per dimension (the matrix is ``scipy.fft.dct(eye, norm='ortho')``,
    applied as a matmul so a batch costs one GEMM);
 3. multiply by ``scale`` (10) and round to integers;
 4. flatten low frequencies first across dimensions (``[k0 d0, k0 d1, ..., k1 d0, ...]``);
-5. map each integer to one unicode character (a fixed offset, so the whole alphabet of possible values
-   is known up front) and byte-pair encode the string with a vocabulary of ``vocab_size`` tokens
-   trained on the dataset with the ``tokenizers`` library's BPE trainer (offline, from scratch; FAST's
-   own release starts from a Hub tokenizer, which cannot be fetched here).
+5. map each integer to one unicode character and byte-pair encode the string with a vocabulary of
+   ``vocab_size`` tokens trained on the dataset with the ``tokenizers`` library's BPE trainer (offline,
+   from scratch; FAST's own release starts from a Hub tokenizer, which cannot be fetched here).
+
+The coefficient alphabet. The reference fits it: from the smallest to the largest rounded coefficient
+of the training chunks (its ``min_token``), and at encode time raises coefficients below that minimum
+to it; it has no upper clamp and leaves larger values to its byte-level BPE. Ours is the fitted range
+widened to at least ``[-coeff_max, coeff_max]`` (the bound for any chunk inside the quantile range,
+so such chunks always round-trip within the rounding error), stored in ``coeff_range``. A character
+BPE has no byte fallback, so a coefficient outside the alphabet (beyond everything seen in fitting and
+beyond the in-range bound) is clamped to its edge at both ends.
 
 Decoding inverts the BPE, divides by the scale, applies the inverse DCT and un-normalises. A token
 sequence that is not valid (an unknown id, or a number of coefficients other than ``seq_len *
@@ -33,9 +44,10 @@ How a chunk tokenizer fits a one-token-per-action interface:
 ``min_seq_len = seq_len``: a sequence must contain at least one whole chunk; shorter inputs would be
 mostly padding and are refused with a :class:`TokenizerInputError`.
 
-Fitted state (percentiles, mean tokens per chunk and the BPE tokenizer JSON as a ``uint8`` buffer) lives
-in the module's ``state_dict``, so it is saved in the policy's safetensors file; loading accepts a JSON
-buffer of any length (``_load_from_state_dict`` resizes it) and rebuilds the BPE tokenizer.
+Fitted state (percentiles, coefficient alphabet, mean tokens per chunk and the BPE tokenizer JSON as a
+``uint8`` buffer) lives in the module's ``state_dict``, so it is saved in the policy's safetensors file;
+loading accepts a JSON buffer of any length (``_load_from_state_dict`` resizes it) and rebuilds the
+BPE tokenizer (a state saved before the alphabet was fitted gets the alphabet it was built with).
 """
 
 from __future__ import annotations
@@ -55,7 +67,7 @@ from tqdm.auto import tqdm
 
 from lerobot_histat.tokenizers import register_tokenizer
 from lerobot_histat.tokenizers.base import ActionTokenizer, TokenizerConfig, TokenizerInputError, TokenizerOutput
-from lerobot_histat.tokenizers.layers import reduce_rows, valid_weights
+from lerobot_histat.tokenizers.losses import reduce_rows, valid_weights
 
 logger = logging.getLogger(__name__)
 
@@ -68,6 +80,9 @@ MIN_RANGE = 1e-6
 
 @dataclass
 class FASTConfig(TokenizerConfig):
+    # Actions per DCT chunk (FAST's time horizon; the paper's S for this tokenizer: 16 RoboCasa, 30
+    # ManiSkill). Sequences shorter than one chunk are refused (min_seq_len).
+    seq_len: int = 16
     # BPE vocabulary size (FAST: 1024). Must cover the coefficient alphabet (see `alphabet_size`).
     vocab_size: int = 1024
     # DCT coefficients are multiplied by this before rounding (FAST: 10).
@@ -90,12 +105,13 @@ class FASTConfig(TokenizerConfig):
 
     @property
     def coeff_max(self) -> int:
-        """Bound on |round(scale * c)|: orthonormal DCT rows have unit norm and |x| <= 1, so
-        |c_k| <= sqrt(seq_len) (Cauchy-Schwarz)."""
+        """Bound on |round(scale * c)| for chunks inside the quantile range: orthonormal DCT rows have
+        unit norm and |x| <= 1, so |c_k| <= sqrt(seq_len) (Cauchy-Schwarz)."""
         return math.ceil(self.scale * math.sqrt(self.seq_len))
 
     @property
     def alphabet_size(self) -> int:
+        """Smallest coefficient alphabet, ``[-coeff_max, coeff_max]`` (``fit`` may widen it)."""
         return 2 * self.coeff_max + 1
 
     def __post_init__(self) -> None:
@@ -111,10 +127,16 @@ class FASTConfig(TokenizerConfig):
             )
         if self.vocab_size < self.alphabet_size:
             raise ValueError(
-                f"FASTConfig.vocab_size={self.vocab_size} is smaller than the {self.alphabet_size} possible "
-                f"rounded DCT coefficients (scale={self.scale}, seq_len={self.seq_len}); raise vocab_size or "
-                "lower scale."
+                f"FASTConfig.vocab_size={self.vocab_size} is smaller than the {self.alphabet_size} rounded DCT "
+                f"coefficients of chunks inside the quantile range (scale={self.scale}, seq_len={self.seq_len}); "
+                "raise vocab_size or lower scale."
             )
+
+
+def _normalise(actions: Tensor, q_low: Tensor, q_high: Tensor) -> Tensor:
+    """Map ``q_low`` / ``q_high`` to -1 / +1 per dimension (no clipping)."""
+    rng = (q_high - q_low).clamp(min=MIN_RANGE)
+    return 2.0 * (actions - q_low) / rng - 1.0
 
 
 def dct_matrix(n: int) -> np.ndarray:
@@ -131,11 +153,11 @@ class FASTTokenizer(ActionTokenizer):
 
     def __init__(self, config: FASTConfig):
         super().__init__(config)
-        # A chunk is seq_len actions; refuse sequences without one whole chunk.
-        self.min_seq_len = config.seq_len
         d, s = config.action_dim, config.seq_len
         self.register_buffer("q_low", -torch.ones(d))
         self.register_buffer("q_high", torch.ones(d))
+        # Smallest and largest coefficient of the alphabet (fitted; see the module docstring).
+        self.register_buffer("coeff_range", torch.tensor([-config.coeff_max, config.coeff_max]))
         self.register_buffer("mean_tokens", torch.full((), float(s * d)))
         # The trained BPE tokenizer as UTF-8 JSON bytes; empty until `fit`.
         self.register_buffer("bpe_json", torch.zeros(0, dtype=torch.uint8))
@@ -157,6 +179,19 @@ class FASTTokenizer(ActionTokenizer):
         return self._bpe is not None
 
     @property
+    def alphabet_size(self) -> int:
+        """Number of distinct rounded coefficients the BPE alphabet holds."""
+        low, high = self.coeff_range.tolist()
+        return high - low + 1
+
+    def coefficient_char(self, value: int) -> str:
+        """The character that stands for the rounded coefficient ``value`` in the BPE strings."""
+        low, high = self.coeff_range.tolist()
+        if not low <= value <= high:
+            raise ValueError(f"coefficient {value} is outside the alphabet [{low}, {high}]")
+        return chr(CHAR_OFFSET + value - low)
+
+    @property
     def max_tokens(self) -> int:
         """Width of ``codes``: BPE never yields more tokens than the ``seq_len * action_dim`` characters."""
         return self.config.seq_len * self.config.action_dim
@@ -172,9 +207,8 @@ class FASTTokenizer(ActionTokenizer):
 
     # -- numeric pipeline ---------------------------------------------------------------------------
     def normalise(self, actions: Tensor) -> Tensor:
-        """Map the fitted quantiles to -1 / +1 and clip."""
-        rng = (self.q_high - self.q_low).clamp(min=MIN_RANGE)
-        return (2.0 * (actions - self.q_low) / rng - 1.0).clamp(-1.0, 1.0)
+        """Map the fitted quantiles to -1 / +1 (values beyond are kept, as FAST does)."""
+        return _normalise(actions, self.q_low, self.q_high)
 
     def denormalise(self, x: Tensor) -> Tensor:
         rng = (self.q_high - self.q_low).clamp(min=MIN_RANGE)
@@ -189,21 +223,29 @@ class FASTTokenizer(ActionTokenizer):
 
     def chunk_coefficients(self, chunk_actions: Tensor) -> Tensor:
         """Rounded, scaled DCT coefficients of chunks ``(..., seq_len, D)`` -> ``(..., seq_len, D)``
-        (float holding integers), frequency along the second-to-last axis."""
+        (float holding integers), frequency along the second-to-last axis, clamped to the alphabet."""
+        q = self._rounded_coefficients(self.normalise(chunk_actions))
+        bounds = self.coeff_range.to(q.dtype)
+        return torch.maximum(torch.minimum(q, bounds[1]), bounds[0])
+
+    def _rounded_coefficients(self, x: Tensor) -> Tensor:
+        """``round(scale * DCT(x))`` of normalised chunks ``(..., seq_len, D)``, not clamped."""
         c = self.config
-        x = self.normalise(chunk_actions).transpose(-1, -2)  # (..., D, S): time last
+        x = x.transpose(-1, -2)  # (..., D, S): time last
         # One GEMM (rows = every chunk and dimension) instead of many tiny batched products.
         coeff = (x.reshape(-1, c.seq_len) @ self.dct.to(x.dtype).T).reshape(x.shape).transpose(-1, -2)
-        return torch.round(coeff * c.scale).clamp_(-c.coeff_max, c.coeff_max)
+        return torch.round(coeff * c.scale)
 
     def coefficients(self, actions: Tensor) -> Tensor:
         """Coefficients of the chunk starting at every position: ``(B, T, D)`` -> ``(B, T, seq_len, D)``."""
         return self.chunk_coefficients(self.chunks(actions))
 
-    def _to_strings(self, q: np.ndarray) -> list[str]:
-        """Integer coefficient rows ``(N, L)`` -> one string per row (one character per coefficient,
-        low frequencies first across dimensions)."""
-        cp = (q.astype(np.int64) + self.config.coeff_max + CHAR_OFFSET).astype("<u4")
+    def _to_strings(self, q: np.ndarray, low: int | None = None) -> list[str]:
+        """Integer coefficient rows ``(N, L)`` (inside the alphabet starting at ``low``, default the
+        fitted one) -> one string per row (one character per coefficient, low frequencies first across
+        dimensions)."""
+        low = int(self.coeff_range[0]) if low is None else low
+        cp = (q.astype(np.int64) - low + CHAR_OFFSET).astype("<u4")
         # A numpy unicode array is UCS-4, so the code points can be viewed as strings without a loop.
         return np.ascontiguousarray(cp).view(f"<U{cp.shape[1]}").ravel().tolist()
 
@@ -344,44 +386,52 @@ class FASTTokenizer(ActionTokenizer):
             starts = np.sort(np.random.default_rng(c.seed).choice(starts, c.max_fit_chunks, replace=False))
         idx = np.minimum(starts[:, None] + np.arange(c.seq_len)[None], ends[starts][:, None] - 1)
 
-        # Nothing is changed until everything has succeeded: a failing fit leaves the old state intact.
-        old_lo, old_hi = self.q_low.clone(), self.q_high.clone()
-        try:
-            self.q_low.copy_(torch.as_tensor(lo, dtype=self.q_low.dtype))
-            self.q_high.copy_(torch.as_tensor(hi, dtype=self.q_high.dtype))
-            chunk_actions = torch.as_tensor(a_np[idx], dtype=self.q_low.dtype, device=self.q_low.device)  # (M,S,D)
-            q = self.chunk_coefficients(chunk_actions).reshape(len(starts), -1).cpu().numpy()
-            strings = self._to_strings(q)
+        # Everything is computed in locals; the tokenizer's state changes only once all has succeeded.
+        dtype, device = self.q_low.dtype, self.q_low.device
+        lo_t, hi_t = (torch.as_tensor(v, dtype=dtype, device=device) for v in (lo, hi))
+        chunk_actions = torch.as_tensor(a_np[idx], dtype=dtype, device=device)  # (M, S, D)
+        q = self._rounded_coefficients(_normalise(chunk_actions, lo_t, hi_t)).reshape(len(starts), -1)
+        # The alphabet: the fitted coefficient range (as FAST), at least the in-range bound.
+        low = min(-c.coeff_max, int(q.min()))
+        high = max(c.coeff_max, int(q.max()))
+        if high - low + 1 > c.vocab_size:
+            raise TokenizerInputError(
+                f"FASTTokenizer.fit: the rounded DCT coefficients of the training chunks span [{low}, {high}], "
+                f"{high - low + 1} values, more than vocab_size={c.vocab_size}; raise "
+                "--policy.tokenizer.vocab_size or lower --policy.tokenizer.scale (or check the normalisation: "
+                "actions far outside their 1st-99th percentile range make large coefficients)."
+            )
+        strings = self._to_strings(q.cpu().numpy(), low)
+        alphabet = [chr(CHAR_OFFSET + i) for i in range(high - low + 1)]
+        bpe = Tokenizer(models.BPE())
+        trainer = trainers.BpeTrainer(vocab_size=c.vocab_size, min_frequency=c.min_frequency,
+                                      initial_alphabet=alphabet, show_progress=False, special_tokens=[])
+        bpe.train_from_iterator(tqdm(strings, desc="FAST: training BPE", leave=False, disable=None), trainer,
+                                length=len(strings))
+        json_buffer = self._json_buffer(bpe.to_str())
+        n_tok = float(np.mean([len(e.ids) for e in bpe.encode_batch(strings)]))
+        table = self._coefficient_table(bpe, low, high)
 
-            alphabet = [chr(CHAR_OFFSET + i) for i in range(c.alphabet_size)]
-            bpe = Tokenizer(models.BPE())
-            trainer = trainers.BpeTrainer(vocab_size=c.vocab_size, min_frequency=c.min_frequency,
-                                          initial_alphabet=alphabet, show_progress=False, special_tokens=[])
-            bpe.train_from_iterator(tqdm(strings, desc="FAST: training BPE", leave=False, disable=None), trainer,
-                                    length=len(strings))
-            json_buffer = self._json_buffer(bpe.to_str())
-            n_tok = float(np.mean([len(e.ids) for e in bpe.encode_batch(strings)]))
-            self._set_bpe(bpe)
-        except BaseException:
-            self.q_low.copy_(old_lo)
-            self.q_high.copy_(old_hi)
-            raise
+        self.q_low.copy_(lo_t)
+        self.q_high.copy_(hi_t)
+        self.coeff_range.copy_(torch.tensor([low, high]))
+        self._bpe, self._id_coeffs = bpe, table
         self._buffers["bpe_json"] = json_buffer
         self.mean_tokens.fill_(n_tok)
-        n_merges = bpe.get_vocab_size() - c.alphabet_size
+        n_merges = bpe.get_vocab_size() - (high - low + 1)
         if n_merges <= 0:
             logger.warning("FASTTokenizer.fit: BPE learned no merges (too little data?); tokens = coefficients")
-        logger.info("FAST fitted on %d actions / %d chunks: vocab %d (%d merges), %.1f tokens per chunk of %d "
-                    "coefficients", a.shape[0], len(strings), bpe.get_vocab_size(), n_merges, n_tok,
-                    self.max_tokens)
+        logger.info("FAST fitted on %d actions / %d chunks: alphabet [%d, %d], vocab %d (%d merges), %.1f tokens "
+                    "per chunk of %d coefficients", a.shape[0], len(strings), low, high, bpe.get_vocab_size(),
+                    n_merges, n_tok, self.max_tokens)
 
     # -- state --------------------------------------------------------------------------------------
     def _json_buffer(self, text: str) -> Tensor:
         data = np.frombuffer(text.encode("utf-8"), dtype=np.uint8).copy()
         return torch.from_numpy(data).to(self.q_low.device)
 
-    def _set_bpe(self, bpe: Tokenizer) -> None:
-        """Install a BPE tokenizer and the id -> coefficients table used by ``decode``."""
+    def _coefficient_table(self, bpe: Tokenizer, low: int, high: int) -> list[np.ndarray]:
+        """The id -> coefficients table ``decode`` uses, for an alphabet ``[low, high]``."""
         c = self.config
         if bpe.get_vocab_size() > c.vocab_size:
             raise ValueError(f"FAST BPE vocabulary has {bpe.get_vocab_size()} tokens, more than vocab_size="
@@ -389,11 +439,17 @@ class FASTTokenizer(ActionTokenizer):
         table: list[np.ndarray] = [np.zeros(0)] * bpe.get_vocab_size()
         for tok, i in bpe.get_vocab().items():
             cp = np.frombuffer(tok.encode("utf-32-le"), dtype="<u4").astype(np.int64)
-            vals = cp - CHAR_OFFSET - c.coeff_max
-            if (np.abs(vals) > c.coeff_max).any():
-                raise ValueError(f"FAST BPE token {i} holds characters outside the coefficient alphabet; the "
-                                 "saved tokenizer does not match this config (scale / seq_len).")
+            vals = cp - CHAR_OFFSET + low
+            if ((vals < low) | (vals > high)).any():
+                raise ValueError(f"FAST BPE token {i} holds characters outside the coefficient alphabet "
+                                 f"[{low}, {high}]; the saved tokenizer does not match this config (scale / seq_len).")
             table[i] = vals.astype(np.float32)
+        return table
+
+    def _set_bpe(self, bpe: Tokenizer) -> None:
+        """Install a BPE tokenizer (alphabet from ``coeff_range``) and its decode table."""
+        low, high = self.coeff_range.tolist()
+        table = self._coefficient_table(bpe, low, high)
         self._bpe, self._id_coeffs = bpe, table
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
@@ -401,6 +457,9 @@ class FASTTokenizer(ActionTokenizer):
         # The JSON buffer's length depends on the fitted tokenizer: resize ours to the incoming one so
         # the default loader's shape check passes, then rebuild the BPE from it.
         key = prefix + "bpe_json"
+        if key in state_dict and prefix + "coeff_range" not in state_dict:
+            # Saved before the alphabet was fitted: it was always [-coeff_max, coeff_max].
+            state_dict[prefix + "coeff_range"] = torch.tensor([-self.config.coeff_max, self.config.coeff_max])
         if key in state_dict:
             self._buffers["bpe_json"] = torch.zeros(state_dict[key].shape, dtype=torch.uint8,
                                                     device=self.bpe_json.device)

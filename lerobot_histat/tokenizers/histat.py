@@ -48,35 +48,35 @@ embeddings are what the spatial decoder reads. :meth:`decode` rebuilds that inpu
 
 Timestamps: ``timestamp_mode="episode"`` (default) uses the caller's timestamps (the policy passes
 ``frame_index / (episode_length - 1)``) and refuses a training pass without them;
-``timestamp_mode="chunk"`` uses ``i / (S - 1)`` when no timestamps are passed.
+``timestamp_mode="chunk"`` uses ``i / (S - 1)`` when no timestamps are passed, ``i`` being the
+position in the sequence handed over and ``S`` its length (there is no tokenizer ``seq_len``: the
+paper's S is the policy's chunk length, see :mod:`~lerobot_histat.tokenizers.base`).
+
+Structure: the pipeline (encoder -> ``f_psi`` -> quantize -> spatial decoder, losses, metrics, FLOP
+rule) is :class:`~lerobot_histat.tokenizers.autoencoder.QuantizedAutoencoder`; this module composes
+its quantize stage from two :class:`~lerobot_histat.tokenizers.quantize.VectorQuantizer` levels (each
+weighted by lambda_vq) and ``f_omega``, and adds the
+:class:`~lerobot_histat.tokenizers.temporal.TemporalDecoder` (lambda_temp); ``f_psi`` and ``f_omega``
+carry lambda_reg.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 from torch.nn import functional as F
 
 from lerobot_histat.tokenizers import register_tokenizer
-from lerobot_histat.tokenizers.base import (
-    ActionTokenizer,
-    TokenizerConfig,
-    TokenizerInputError,
-    TokenizerOutput,
-)
-from lerobot_histat.tokenizers.layers import (
-    build_mlp,
-    chunk_positions,
-    matmul_macs,
-    reduce_rows,
-    sq_norm_rows,
-    valid_weights,
-)
+from lerobot_histat.tokenizers.autoencoder import CodebookConfig, Quantized, QuantizedAutoencoder
+from lerobot_histat.tokenizers.base import TokenizerInputError
+from lerobot_histat.tokenizers.layers import chunk_positions
 from lerobot_histat.tokenizers.lipschitz import LIPSCHITZ_MODES, LipschitzMLP
-from lerobot_histat.tokenizers.quantize import CODEBOOK_INITS, VectorQuantizer
+from lerobot_histat.tokenizers.losses import LossBook
+from lerobot_histat.tokenizers.quantize import VectorQuantizer
+from lerobot_histat.tokenizers.temporal import TemporalDecoder
 
 logger = logging.getLogger(__name__)
 
@@ -85,29 +85,10 @@ SPATIAL_INPUTS = ("qa", "qz_prime", "both")
 TIMESTAMP_MODES = ("episode", "chunk")
 
 
-def check_codes(name: str, codes: Tensor, n_levels: int, sizes: tuple[int, ...]) -> None:
-    """Validate a ``(B, S, n_levels)`` long code tensor before decoding it."""
-    if not isinstance(codes, Tensor) or codes.ndim != 3 or codes.shape[-1] != n_levels:
-        shape = tuple(codes.shape) if isinstance(codes, Tensor) else type(codes).__name__
-        raise TokenizerInputError(f"{name}.decode expects codes of shape (batch, seq_len, {n_levels}), got "
-                                  f"{shape}; pass the `codes` that forward() returned.")
-    if codes.dtype.is_floating_point:
-        raise TokenizerInputError(f"{name}.decode expects integer codes, got {codes.dtype}; pass `codes`, "
-                                  "not `embeddings`.")
-    for level, size in enumerate(sizes):
-        c = codes[..., level]
-        if c.numel() and (c.min() < 0 or c.max() >= size):
-            raise TokenizerInputError(
-                f"{name}.decode: level-{level} codes must lie in [0, {size}), got "
-                f"[{int(c.min())}, {int(c.max())}]; were they made by another tokenizer?"
-            )
-
-
 @dataclass
-class HiSTATConfig(TokenizerConfig):
+class HiSTATConfig(CodebookConfig):
     """HiST-AT settings; defaults follow the paper's Section IV-A (see the module docstring)."""
 
-    encoder_dims: list[int] = field(default_factory=lambda: [64, 128])
     latent_dim: int = 208
     n_sub_codes: int = 64  # alpha * K, codebook Z
     n_codes: int = 16  # K, codebook A
@@ -123,21 +104,14 @@ class HiSTATConfig(TokenizerConfig):
     lambda_spat: float = 1.0
     lambda_temp: float = 0.02
     lambda_reg: float = 1e-4
-    codebook_init: str = "random"
-    # Dead-code re-seeding: a code whose EMA usage share falls below this fraction of a uniform share
-    # is replaced by a random batch latent (0 disables). Decay 0.8 as HVQ. On the synthetic data of
-    # tests/test_vq_tokenizers.py thresholds 0.05-0.2 differed within seed noise; 0 (off) collapsed
-    # HiST-AT to 4 of 64 / 3 of 16 codes and doubled its reconstruction error.
-    dead_code_threshold: float = 0.1
-    ema_decay: float = 0.8
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for name, value, allowed in (
             ("temporal_input", self.temporal_input, TEMPORAL_INPUTS),
             ("spatial_input", self.spatial_input, SPATIAL_INPUTS),
             ("timestamp_mode", self.timestamp_mode, TIMESTAMP_MODES),
             ("lipschitz_mode", self.lipschitz_mode, LIPSCHITZ_MODES),
-            ("codebook_init", self.codebook_init, CODEBOOK_INITS),
         ):
             if value not in allowed:
                 raise ValueError(f"HiSTATConfig.{name}={value!r} is not one of {allowed}")
@@ -146,48 +120,74 @@ class HiSTATConfig(TokenizerConfig):
 
 
 @register_tokenizer("histat")
-class HiSTATTokenizer(ActionTokenizer):
+class HiSTATTokenizer(QuantizedAutoencoder):
     config_class = HiSTATConfig
     config: HiSTATConfig
 
-    def __init__(self, config: HiSTATConfig):
-        super().__init__(config)
-        c = config
-        self.encoder = build_mlp([c.action_dim, *c.encoder_dims], final_activation="gelu")
+    def _build_latent(self) -> None:
+        c = self.config
         self.f_psi = LipschitzMLP([c.encoder_dims[-1], c.latent_dim], final_activation="sigmoid",
-                                  mode=c.lipschitz_mode)
-        vq_kwargs = dict(dead_code_threshold=c.dead_code_threshold, ema_decay=c.ema_decay,
-                         init=c.codebook_init)
+                                  mode=c.lipschitz_mode, reg_weight=c.lambda_reg)
+        vq_kwargs = dict(commit_weight=c.lambda_vq, codebook_weight=c.lambda_vq, **c.codebook_kwargs())
         self.quant_z = VectorQuantizer(c.latent_dim, c.n_sub_codes, **vq_kwargs)
         if c.hierarchical:
             self.f_omega = LipschitzMLP([c.latent_dim] * (c.omega_depth + 1), hidden_activation="relu",
-                                        mode=c.lipschitz_mode)
+                                        mode=c.lipschitz_mode, reg_weight=c.lambda_reg)
             self.quant_a = VectorQuantizer(c.latent_dim, c.n_codes, **vq_kwargs)
+        # One level: both decoders read Q^Z (the ablation switches do not apply).
         self.spatial_input = c.spatial_input if c.hierarchical else "qz"
-        dec_in = 2 * c.latent_dim if self.spatial_input == "both" else c.latent_dim
-        self.decoder = build_mlp([dec_in, *reversed(c.encoder_dims), c.action_dim])
         self.temporal_input = c.temporal_input if c.hierarchical else "qz"
+
+    def _build_heads(self) -> None:
+        c = self.config
         if c.temporal_reconstruction:
-            h = c.temporal_hidden_dim
-            self.temporal_decoder = build_mlp([c.latent_dim, h, h, 1], final_activation="sigmoid")
+            self.temporal_decoder = TemporalDecoder(c.latent_dim, c.temporal_hidden_dim, c.lambda_temp)
+
+    # -- what the pipeline asks -----------------------------------------------------------------------
+    @property
+    def project(self) -> LipschitzMLP:
+        return self.f_psi
+
+    @property
+    def quantizers(self) -> list[VectorQuantizer]:
+        return [self.quant_z, self.quant_a] if self.config.hierarchical else [self.quant_z]
+
+    @property
+    def regularised(self) -> dict[str, LipschitzMLP]:
+        return {"_z": self.f_psi, "_a": self.f_omega} if self.config.hierarchical else {"_z": self.f_psi}
+
+    @property
+    def recon_weight(self) -> float:
+        return self.config.lambda_spat
 
     @property
     def embedding_dim(self) -> int:
         return 2 * self.config.latent_dim if self.spatial_input == "both" else self.config.latent_dim
 
-    @property
-    def n_levels(self) -> int:
-        return 2 if self.config.hierarchical else 1
+    # -- the hierarchy --------------------------------------------------------------------------------
+    def _decoder_input(self, parts: dict[str, Tensor]) -> Tensor:
+        if self.spatial_input == "both":
+            return torch.cat([parts["qz_prime"], parts["qa"]], dim=-1)
+        return parts[self.spatial_input]
 
-    # -- helpers --------------------------------------------------------------------------------------
-    def _decoder_input(self, qz: Tensor, qz_prime: Tensor | None, qa: Tensor | None) -> Tensor:
-        if self.spatial_input == "qz":
-            return qz
-        if self.spatial_input == "qa":
-            return qa
-        if self.spatial_input == "qz_prime":
-            return qz_prime
-        return torch.cat([qz_prime, qa], dim=-1)
+    def quantize(self, latents: Tensor, weights: Tensor | None, book: LossBook) -> Quantized:
+        out_z = self.quant_z(latents, weights)
+        book.add(out_z, "_z")
+        parts = {"qz": out_z.quantized}
+        if not self.config.hierarchical:
+            return Quantized(out_z.quantized, out_z.indices[:, None], parts)
+        parts["qz_prime"] = self.f_omega(parts["qz"])
+        out_a = self.quant_a(parts["qz_prime"], weights)
+        book.add(out_a, "_a")
+        parts["qa"] = out_a.quantized
+        codes = torch.stack([out_z.indices, out_a.indices], dim=1)
+        return Quantized(self._decoder_input(parts), codes, parts)
+
+    def add_head_losses(self, z: Quantized, timestamps: Tensor | None, batch_shape: tuple[int, int],
+                        weights: Tensor | None, book: LossBook) -> None:
+        if self.config.temporal_reconstruction:
+            t_in = z.parts[self.temporal_input]
+            book.add(self.temporal_decoder.loss(t_in, self._targets(timestamps, *batch_shape, t_in), weights))
 
     def _targets(self, timestamps: Tensor | None, b: int, s: int, like: Tensor) -> Tensor:
         if timestamps is None:
@@ -201,62 +201,6 @@ class HiSTATTokenizer(ActionTokenizer):
             return chunk_positions(b, s, like.device, like.dtype).reshape(-1)
         return timestamps.to(like.dtype).reshape(-1)
 
-    # -- the three operations -------------------------------------------------------------------------
-    def forward(self, actions: Tensor, timestamps: Tensor | None = None,
-                action_is_pad: Tensor | None = None) -> TokenizerOutput:
-        self.check_actions(actions, timestamps)
-        c = self.config
-        b, s, a = actions.shape
-        x = actions.reshape(b * s, a)
-        w = valid_weights(action_is_pad, b, s, type(self).__name__)
-
-        v = self.f_psi(self.encoder(x))  # V'
-        out_z = self.quant_z(v, w)
-        qz = out_z.quantized
-        losses: dict[str, Tensor] = {"commit_z": out_z.commit_loss, "codebook_z": out_z.codebook_loss}
-        qz_prime = qa = None
-        codes = out_z.indices[:, None]
-        if c.hierarchical:
-            qz_prime = self.f_omega(qz)
-            out_a = self.quant_a(qz_prime, w)
-            qa = out_a.quantized
-            losses.update(commit_a=out_a.commit_loss, codebook_a=out_a.codebook_loss)
-            codes = torch.stack([out_z.indices, out_a.indices], dim=1)
-
-        dec_in = self._decoder_input(qz, qz_prime, qa)
-        recon = self.decoder(dec_in)
-        losses["spat"] = reduce_rows(sq_norm_rows(recon - x), w)
-        if c.temporal_reconstruction:
-            t_in = {"qz": qz, "qz_prime": qz_prime, "qa": qa}[self.temporal_input]
-            t_hat = self.temporal_decoder(t_in).squeeze(-1)
-            target = self._targets(timestamps, b, s, t_hat)
-            losses["temp"] = reduce_rows((t_hat - target).pow(2), w)
-        losses["reg_z"] = self.f_psi.lipschitz_bound()
-        if c.hierarchical:
-            losses["reg_a"] = self.f_omega.lipschitz_bound()
-
-        vq = sum(v_ for k, v_ in losses.items() if k.startswith(("commit", "codebook")))
-        loss = c.lambda_vq * vq + c.lambda_spat * losses["spat"]
-        if "temp" in losses:
-            loss = loss + c.lambda_temp * losses["temp"]
-        loss = loss + c.lambda_reg * (losses["reg_z"] + losses.get("reg_a", 0.0))
-
-        with torch.no_grad():
-            metrics = {
-                "recon_mse": float(reduce_rows((recon - x).pow(2).mean(-1), w)),
-                "usage_z": float(out_z.usage), "perplexity_z": float(out_z.perplexity),
-                "lipschitz_z": float(losses["reg_z"]),
-            }
-            if c.hierarchical:
-                metrics.update(usage_a=float(out_a.usage), perplexity_a=float(out_a.perplexity),
-                               lipschitz_a=float(losses["reg_a"]))
-            if "temp" in losses:
-                metrics["temp_mse"] = float(losses["temp"])
-        return TokenizerOutput(
-            embeddings=dec_in.reshape(b, s, -1), reconstruction=recon.reshape(b, s, a), loss=loss,
-            losses=losses, metrics=metrics, codes=codes.reshape(b, s, -1),
-        )
-
     def _code_table(self) -> tuple[Tensor, Tensor, Tensor]:
         """``f_omega`` and the level-2 assignment depend only on which of the ``n_sub_codes`` codes was
         chosen, so they can be evaluated once per sub-code: returns ``Q^Z'`` of every sub-code
@@ -265,73 +209,33 @@ class HiSTATTokenizer(ActionTokenizer):
         a_idx = self.quant_a.nearest(qz_prime)
         return qz_prime, a_idx, self.quant_a.lookup(a_idx)
 
-    def encode_with_codes(self, actions: Tensor, timestamps: Tensor | None = None,
-                          with_codes: bool = True) -> tuple[Tensor, Tensor | None]:
-        """Embeddings ``(B, S, embedding_dim)`` and codes ``(B, S, n_levels)`` without loss bookkeeping.
-
-        Without autograd (inference) the hierarchy is evaluated through the per-sub-code table of
+    def _encode_rows(self, latents: Tensor, with_codes: bool) -> tuple[Tensor, Tensor | None]:
+        """Without autograd (inference) the hierarchy is evaluated through the per-sub-code table of
         :meth:`_code_table` (exact: same codes and embeddings, but ``f_omega`` runs on 64 codebook rows
-        instead of every action). With autograd on it runs the straight-through path of ``forward``.
-        """
-        self.check_actions(actions, timestamps)
-        b, s, a = actions.shape
-        x = actions.reshape(b * s, a)
-        v = self.f_psi(self.encoder(x))
-        z_idx = self.quant_z.nearest(v)
+        instead of every action). With autograd on it runs the straight-through path of ``forward``."""
         if not self.config.hierarchical:
-            qz = self.quant_z.lookup(z_idx)
-            if torch.is_grad_enabled():
-                qz = v + (qz - v).detach()
-            return qz.reshape(b, s, -1), z_idx.reshape(b, s, 1)
+            qz, z_idx = self.quant_z.quantize(latents)
+            return qz, z_idx[:, None]
         if torch.is_grad_enabled():
-            qz = v + (self.quant_z.lookup(z_idx) - v).detach()
+            qz, z_idx = self.quant_z.quantize(latents)
             qz_prime = self.f_omega(qz)
-            a_idx = self.quant_a.nearest(qz_prime)
-            qa = qz_prime + (self.quant_a.lookup(a_idx) - qz_prime).detach()
+            qa, a_idx = self.quant_a.quantize(qz_prime)
+            parts = {"qz": qz, "qz_prime": qz_prime, "qa": qa}
         else:
+            z_idx = self.quant_z.nearest(latents)
             table_zp, table_a, table_qa = self._code_table()
             a_idx = table_a[z_idx] if with_codes else None
-            qa = F.embedding(z_idx, table_qa)
-            qz_prime = F.embedding(z_idx, table_zp) if self.spatial_input != "qa" else None
-        emb = self._decoder_input(None, qz_prime, qa)
-        codes = torch.stack([z_idx, a_idx], dim=1).reshape(b, s, 2) if with_codes else None
-        return emb.reshape(b, s, -1), codes
+            parts = {"qa": F.embedding(z_idx, table_qa)}
+            if self.spatial_input != "qa":
+                parts["qz_prime"] = F.embedding(z_idx, table_zp)
+        codes = torch.stack([z_idx, a_idx], dim=1) if with_codes else None
+        return self._decoder_input(parts), codes
 
-    def encode(self, actions: Tensor, timestamps: Tensor | None = None) -> Tensor:
-        return self.encode_with_codes(actions, timestamps, with_codes=False)[0]
-
-    def decode(self, codes: Tensor) -> Tensor:
-        c = self.config
-        sizes = (c.n_sub_codes, c.n_codes) if c.hierarchical else (c.n_sub_codes,)
-        check_codes(type(self).__name__, codes, self.n_levels, sizes)
-        b, s, _ = codes.shape
-        flat = codes.reshape(b * s, -1)
-        if not c.hierarchical:
-            dec_in = self.quant_z.lookup(flat[:, 0])
-        else:
-            qa = self.quant_a.lookup(flat[:, 1])
-            qz_prime = self.f_omega(self.quant_z.lookup(flat[:, 0])) if self.spatial_input != "qa" else None
-            dec_in = self._decoder_input(None, qz_prime, qa)
-        return self.decoder(dec_in).reshape(b, s, c.action_dim)
-
-    def flops_per_action(self, training: bool = False) -> int:
-        """FLOPs per action, counted as 2 x multiply-adds of the matrix products.
-
-        Counting rule (shared by all our VQ tokenizers): every linear layer costs ``in*out`` MACs per
-        action, a nearest-code search ``D*K`` MACs; elementwise work, weight normalisation (per batch)
-        and lookups are not counted. ``training=False`` is the :meth:`encode` path as it runs without
-        autograd: encoder, ``f_psi`` and the level-1 search (``f_omega`` and the level-2 search run on
-        the 64 sub-codes once per batch, not per action, so they are not counted).
-        ``training=True`` is one training step: 3x (forward + backward) the MACs of every trainable
-        layer (encoder, ``f_psi``, ``f_omega``, both decoders) plus the searches once (no gradient).
-        """
-        c = self.config
-        search = c.latent_dim * c.n_sub_codes + (c.latent_dim * c.n_codes if c.hierarchical else 0)
-        if not training:
-            return 2 * (matmul_macs(self.encoder) + matmul_macs(self.f_psi) + c.latent_dim * c.n_sub_codes)
-        trainable = matmul_macs(self.encoder) + matmul_macs(self.f_psi) + matmul_macs(self.decoder)
-        if c.hierarchical:
-            trainable += matmul_macs(self.f_omega)
-        if c.temporal_reconstruction:
-            trainable += matmul_macs(self.temporal_decoder)
-        return 2 * (3 * trainable + search)
+    def _decoder_input_from_codes(self, codes: Tensor) -> Tensor:
+        """``Q^A = A[a_index]``; ``Q^Z' = f_omega(Z[z_index])`` where the decoder reads it."""
+        if not self.config.hierarchical:
+            return self.quant_z.lookup(codes[:, 0])
+        parts = {"qa": self.quant_a.lookup(codes[:, 1])}
+        if self.spatial_input != "qa":
+            parts["qz_prime"] = self.f_omega(self.quant_z.lookup(codes[:, 0]))
+        return self._decoder_input(parts)

@@ -1,8 +1,8 @@
-"""Shared building blocks of the learned tokenizers: plain MLP builders, masked loss reduction and
-FLOP counting.
+"""Shared building blocks of the learned tokenizers: plain MLP builders, chunk positions and FLOP
+counting (loss bookkeeping is in :mod:`~lerobot_histat.tokenizers.losses`).
 
 Kept separate from the tokenizers so HiST-AT and its baselines (VQ-VAE, LipVQ-VAE, LFQ-VAE) use the
-very same encoder/decoder shapes, the same loss reduction and the same counting rule.
+very same encoder/decoder shapes and the same counting rule.
 """
 
 from __future__ import annotations
@@ -11,8 +11,6 @@ from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
-
-from lerobot_histat.tokenizers.base import TokenizerInputError
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "gelu": nn.GELU,
@@ -60,34 +58,6 @@ def matmul_macs(module: nn.Module) -> int:
 
     return sum(m.in_features * m.out_features for m in module.modules()
                if isinstance(m, (nn.Linear, LipschitzLinear)))
-
-
-def valid_weights(action_is_pad: Tensor | None, batch: int, seq: int, name: str) -> Tensor | None:
-    """Per-row loss weights ``(B*S,)`` that average over the non-padded actions only, or ``None``
-    when nothing is padded (then a plain mean is used)."""
-    if action_is_pad is None:
-        return None
-    if action_is_pad.shape != (batch, seq):
-        raise TokenizerInputError(
-            f"{name}: action_is_pad must have shape {(batch, seq)} (batch, seq_len), "
-            f"got {tuple(action_is_pad.shape)}"
-        )
-    valid = (~action_is_pad.bool()).reshape(-1).float()
-    # clamp: an all-padded batch gives zero losses instead of NaN.
-    return valid / valid.sum().clamp_min(1.0)
-
-
-def reduce_rows(row_values: Tensor, weights: Tensor | None) -> Tensor:
-    """Average a per-row quantity ``(N,)`` over the valid rows."""
-    if weights is None:
-        return row_values.mean()
-    return (row_values * weights).sum()
-
-
-def sq_norm_rows(x: Tensor) -> Tensor:
-    """``||x_k||_2^2`` per row: the paper's losses (eqs. 5-8) are squared L2 norms per sample,
-    averaged over the B*S samples."""
-    return x.pow(2).sum(-1)
 
 
 def chunk_positions(batch: int, seq: int, device: torch.device, dtype: torch.dtype) -> Tensor:

@@ -17,7 +17,9 @@ which scales the latents almost to a constant; we avoid that.
 A :class:`LipschitzMLP` chains such layers with 1-Lipschitz activations (ReLU, tanh, leaky ReLU;
 sigmoid is 1/4-Lipschitz), so the whole network is Lipschitz with constant at most the product of
 the layer bounds: :meth:`LipschitzMLP.lipschitz_bound` is that product, the paper's
-``L_reg`` regulariser. GELU is *not* 1-Lipschitz (its slope peaks near 1.13) and is refused.
+``L_reg`` regulariser, which :meth:`LipschitzMLP.regulariser` returns weighted by the network's own
+``reg_weight`` (the paper's lambda_reg). GELU is *not* 1-Lipschitz (its slope peaks near 1.13) and is
+refused.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from lerobot_histat.tokenizers.layers import activation
+from lerobot_histat.tokenizers.losses import LossPart
 
 # Activations whose Lipschitz constant is <= 1, so the product of layer bounds stays a valid bound.
 ONE_LIPSCHITZ = ("relu", "tanh", "leaky_relu", "sigmoid")
@@ -98,10 +101,12 @@ class LipschitzMLP(nn.Module):
         hidden_activation: activation between layers (must be 1-Lipschitz: relu, tanh, leaky_relu).
         final_activation: optional activation after the last layer (sigmoid/tanh/relu or None).
         mode, c_init: passed to every :class:`LipschitzLinear`.
+        reg_weight: weight of the bound in :meth:`regulariser` (the paper's lambda_reg).
     """
 
     def __init__(self, dims: Sequence[int], hidden_activation: str = "relu",
-                 final_activation: str | None = None, mode: str = "paper", c_init: float | None = None):
+                 final_activation: str | None = None, mode: str = "paper", c_init: float | None = None,
+                 reg_weight: float = 0.0):
         super().__init__()
         if len(dims) < 2:
             raise ValueError(f"a Lipschitz network needs at least input and output sizes, got {list(dims)}")
@@ -117,6 +122,7 @@ class LipschitzMLP(nn.Module):
         self.hidden_activation = activation(hidden_activation)
         self.final_activation = activation(final_activation)
         self.in_features, self.out_features = dims[0], dims[-1]
+        self.reg_weight = reg_weight
 
     def normalized_weights(self) -> list[Tensor]:
         return [layer.normalized_weight() for layer in self.layers]
@@ -143,3 +149,9 @@ class LipschitzMLP(nn.Module):
         for layer in self.layers[1:]:
             bound = bound * layer.lipschitz_bound()
         return bound
+
+    def regulariser(self) -> LossPart:
+        """``L_reg``: the bound as loss term ``reg`` (weighted by ``reg_weight``), and as metric
+        ``lipschitz``."""
+        bound = self.lipschitz_bound()
+        return LossPart.single("reg", bound, self.reg_weight, {"lipschitz": bound})

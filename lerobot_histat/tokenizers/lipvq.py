@@ -2,9 +2,9 @@
 
 As :mod:`~lerobot_histat.tokenizers.vq` but the projection to the latent is a Lipschitz layer
 (``f_psi``, eq. 2 of HiST-AT) followed by a sigmoid, and the loss adds ``lambda_reg * softplus(c)``
-(the Lipschitz regulariser). Unlike the public LipVQ-VAE code, the quantizer has a straight-through
-estimator (so the reconstruction trains the encoder and ``f_psi``), the regulariser is actually in the
-loss, and ``c`` starts at the largest absolute row sum instead of 1 (see
+(the Lipschitz regulariser, term ``reg``). Unlike the public LipVQ-VAE code, the quantizer has a
+straight-through estimator (so the reconstruction trains the encoder and ``f_psi``), the regulariser
+is actually in the loss, and ``c`` starts at the largest absolute row sum instead of 1 (see
 :mod:`~lerobot_histat.tokenizers.lipschitz`).
 """
 
@@ -12,11 +12,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from torch import Tensor, nn
-
 from lerobot_histat.tokenizers import register_tokenizer
 from lerobot_histat.tokenizers.lipschitz import LIPSCHITZ_MODES, LipschitzMLP
-from lerobot_histat.tokenizers.vq import FlatVQTokenizer, VQConfig
+from lerobot_histat.tokenizers.vq import VQConfig, VQVAETokenizer
 
 
 @dataclass
@@ -33,21 +31,19 @@ class LipVQConfig(VQConfig):
 
 
 @register_tokenizer("lipvq")
-class LipVQVAETokenizer(FlatVQTokenizer):
+class LipVQVAETokenizer(VQVAETokenizer):
     config_class = LipVQConfig
     config: LipVQConfig
 
-    def _build_projection(self) -> nn.Module:
+    def _build_projection(self) -> LipschitzMLP:
         c = self.config
         return LipschitzMLP([c.encoder_dims[-1], c.latent_dim], final_activation="sigmoid",
-                            mode=c.lipschitz_mode)
+                            mode=c.lipschitz_mode, reg_weight=c.lambda_reg)
 
     @property
     def f_psi(self) -> LipschitzMLP:
         return self.project
 
-    def _extra_losses(self) -> dict[str, Tensor]:
-        return {"reg": self.project.lipschitz_bound()}
-
-    def _weighted_extra(self, losses: dict[str, Tensor]) -> Tensor:
-        return self.config.lambda_reg * losses["reg"]
+    @property
+    def regularised(self) -> dict[str, LipschitzMLP]:
+        return {"": self.project}

@@ -21,7 +21,8 @@ from torch import Tensor, nn
 
 from lerobot_histat.tokenizers import register_tokenizer
 from lerobot_histat.tokenizers.base import ActionTokenizer, TokenizerConfig, TokenizerOutput
-from lerobot_histat.tokenizers.layers import build_mlp, reduce_rows, valid_weights
+from lerobot_histat.tokenizers.layers import build_mlp
+from lerobot_histat.tokenizers.losses import reduce_rows, valid_weights
 
 
 @dataclass
@@ -36,7 +37,7 @@ class MLPConfig(TokenizerConfig):
     recon_weight: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("action_dim", "seq_len", "embed_dim", "hidden_dim", "decoder_hidden_dim"):
+        for name in ("action_dim", "embed_dim", "hidden_dim", "decoder_hidden_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"MLPConfig.{name} must be >= 1, got {getattr(self, name)}")
 

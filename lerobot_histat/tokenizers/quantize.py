@@ -2,8 +2,10 @@
 
 Each quantizer takes rows ``x`` ``(N, D)`` (plus optional per-row loss weights that exclude padded
 actions) and returns a :class:`QuantizerOutput`: the straight-through quantized rows (value = code,
-gradient -> ``x``), the raw code vectors (gradient -> codebook), the indices, the *unweighted* loss
-terms and cheap codebook-health statistics. Tokenizers weight and sum the terms.
+gradient -> ``x``), the raw code vectors (gradient -> codebook), the indices, its *unweighted* loss
+terms, their weighted sum (each quantizer is built with its own loss weights) and cheap codebook-health
+statistics. Both also offer the loss-free path a tokenizer's ``encode`` uses (:meth:`quantize`), the
+code vectors of indices (:meth:`lookup`) and their cost per row for ``flops_per_action``.
 """
 
 from __future__ import annotations
@@ -15,23 +17,35 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lerobot_histat.tokenizers.layers import reduce_rows, sq_norm_rows
+from lerobot_histat.tokenizers.losses import LossPart, reduce_rows, sq_norm_rows
 
 logger = logging.getLogger(__name__)
 
 CODEBOOK_INITS = ("random", "batch")
 
 
-@dataclass
-class QuantizerOutput:
+@dataclass(kw_only=True)
+class QuantizerOutput(LossPart):
+    """A :class:`LossPart` (``losses``, weighted ``loss``, ``metrics``) plus the quantized rows."""
+
     quantized: Tensor  # (N, D) straight-through: forward value = code, backward gradient -> input
     codes: Tensor  # (N, D) the selected code vectors themselves (gradient -> codebook)
     indices: Tensor  # (N,) long
-    commit_loss: Tensor  # ||x - sg(q)||^2: moves the input side only
-    codebook_loss: Tensor  # ||sg(x) - q||^2: moves the codebook only (0 for LFQ)
-    usage: Tensor | None = None  # fraction of codes used by the (valid) rows of this batch
-    perplexity: Tensor | None = None  # exp(entropy of the code histogram)
-    extra_losses: dict[str, Tensor] | None = None
+
+    @property
+    def usage(self) -> Tensor | None:
+        """Fraction of codes used by the (valid) rows of this batch (None without statistics)."""
+        return self.metrics.get("usage")
+
+    @property
+    def perplexity(self) -> Tensor | None:
+        """exp(entropy of the code histogram) (None without statistics)."""
+        return self.metrics.get("perplexity")
+
+
+def straight_through(x: Tensor, q: Tensor) -> Tensor:
+    """``q`` in the forward pass, gradient straight to ``x``; just ``q`` when autograd is off."""
+    return x + (q - x).detach() if torch.is_grad_enabled() else q
 
 
 def code_statistics(indices: Tensor, n_codes: int, weights: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
@@ -106,10 +120,13 @@ class VectorQuantizer(nn.Module):
     ``dead_code_threshold=0`` disables it. Initialisation: ``"random"`` (the paper: codebooks randomly
     initialised, ``U(-1/K, 1/K)`` as VQ-VAE) or ``"batch"`` (codes copied from random rows of the first
     training batch).
+
+    Loss weights: ``loss = commit_weight * commit + codebook_weight * codebook`` (0.25 each: VQ-VAE's
+    beta, HiST-AT's lambda_vq, LipVQ-VAE's weights).
     """
 
     def __init__(self, dim: int, n_codes: int, dead_code_threshold: float = 0.1, ema_decay: float = 0.8,
-                 init: str = "random"):
+                 init: str = "random", commit_weight: float = 0.25, codebook_weight: float = 0.25):
         super().__init__()
         if init not in CODEBOOK_INITS:
             raise ValueError(f"unknown codebook init {init!r}; choose one of {CODEBOOK_INITS}")
@@ -119,6 +136,7 @@ class VectorQuantizer(nn.Module):
             raise ValueError(f"ema_decay must be in [0, 1), got {ema_decay}")
         self.dim, self.n_codes = dim, n_codes
         self.dead_code_threshold, self.ema_decay, self.init = dead_code_threshold, ema_decay, init
+        self.commit_weight, self.codebook_weight = commit_weight, codebook_weight
         self.codebook = nn.Parameter(torch.empty(n_codes, dim).uniform_(-1.0 / n_codes, 1.0 / n_codes))
         # EMA usage share per code; a negative value marks "not yet started" (set on first batch).
         self.register_buffer("ema_usage", torch.full((n_codes,), -1.0))
@@ -135,6 +153,20 @@ class VectorQuantizer(nn.Module):
     def lookup(self, indices: Tensor) -> Tensor:
         """Code vectors for indices (gradient -> codebook)."""
         return F.embedding(indices, self.codebook)
+
+    def quantize(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``(quantized, indices)`` without losses, statistics or codebook maintenance (``encode``);
+        straight-through when autograd is on."""
+        indices = self.nearest(x)
+        return straight_through(x, self.lookup(indices)), indices
+
+    @property
+    def search_macs(self) -> int:
+        """Multiply-adds per row of the nearest-code search (no gradient flows through it)."""
+        return self.dim * self.n_codes
+
+    #: Multiply-adds per row of loss terms that are differentiated (none: the losses are elementwise).
+    loss_macs: int = 0
 
     @torch.no_grad()
     def _sample_rows(self, x: Tensor, weights: Tensor | None, n: int) -> Tensor:
@@ -176,15 +208,17 @@ class VectorQuantizer(nn.Module):
         indices = self.nearest(x)
         codes = self.lookup(indices)
         quantized, commit, codebook = quantize_with_losses(x, codes, weights)
-        usage = perplexity = None
+        metrics: dict[str, Tensor] = {}
         if self.training or with_stats:
-            share, usage, perplexity = code_statistics(indices, self.n_codes, weights)
+            share, metrics["usage"], metrics["perplexity"] = code_statistics(indices, self.n_codes, weights)
             if self.training:
                 with torch.no_grad():
                     started = self.ema_usage >= 0
                     ema = self.ema_decay * self.ema_usage + (1 - self.ema_decay) * share
                     self.ema_usage.copy_(torch.where(started, ema, torch.full_like(ema, 1.0 / self.n_codes)))
-        return QuantizerOutput(quantized, codes, indices, commit, codebook, usage, perplexity)
+        return QuantizerOutput(losses={"commit": commit, "codebook": codebook},
+                               loss=self.commit_weight * commit + self.codebook_weight * codebook,
+                               metrics=metrics, quantized=quantized, codes=codes, indices=indices)
 
 
 class LookupFreeQuantizer(nn.Module):
@@ -194,20 +228,25 @@ class LookupFreeQuantizer(nn.Module):
     codebook is the ``2^n_bits`` corners of the hypercube and no code vector is learned. The index is
     ``sum_i [q_i > 0] 2^i``.
 
-    Losses: ``commit = mean ||x - sg(q)||^2``; the entropy term ``per_sample_entropy -
+    Losses: ``commit = mean ||x - sg(q)||^2``; the entropy term ``entropy = per_sample_entropy -
     diversity_weight * codebook_entropy``, with ``p(c | x) = softmax(-||x - c||^2 / temperature)`` over
     all ``2^n_bits`` codes: minimising the per-sample entropy makes each latent confident, maximising
-    the entropy of the batch-averaged distribution spreads the batch over the codebook. Straight-through
-    gradients as :class:`VectorQuantizer`. ``codebook_loss`` is always 0 (nothing to learn).
+    the entropy of the batch-averaged distribution spreads the batch over the codebook. The entropy
+    term is only computed when it can train something (autograd on, or training mode).
+    ``loss = commit_weight * commit + entropy_weight * entropy`` (0.25 and 0.1, as MAGVIT-v2 /
+    vector-quantize-pytorch). Straight-through gradients as :class:`VectorQuantizer`; there is no
+    codebook loss (nothing to learn).
     """
 
-    def __init__(self, n_bits: int = 10, temperature: float = 0.01, diversity_weight: float = 1.0):
+    def __init__(self, n_bits: int = 10, temperature: float = 0.01, diversity_weight: float = 1.0,
+                 commit_weight: float = 0.25, entropy_weight: float = 0.1):
         super().__init__()
         if not 1 <= n_bits <= 16:
             raise ValueError(f"n_bits must be in [1, 16] (the entropy term enumerates 2^n_bits codes), "
                              f"got {n_bits}")
         self.n_bits, self.n_codes = n_bits, 2 ** n_bits
         self.temperature, self.diversity_weight = temperature, diversity_weight
+        self.commit_weight, self.entropy_weight = commit_weight, entropy_weight
         self.register_buffer("bit_values", 2 ** torch.arange(n_bits), persistent=False)
         all_codes = ((torch.arange(self.n_codes)[:, None] & self.bit_values) > 0).float() * 2 - 1
         self.register_buffer("all_codes", all_codes, persistent=False)  # (2^d, d)
@@ -216,12 +255,34 @@ class LookupFreeQuantizer(nn.Module):
         """``(...)`` long -> ``(..., n_bits)`` of +-1."""
         return ((indices[..., None] & self.bit_values) > 0).to(torch.float32) * 2 - 1
 
-    def forward(self, x: Tensor, weights: Tensor | None = None, with_stats: bool = True) -> QuantizerOutput:
+    def lookup(self, indices: Tensor) -> Tensor:
+        """Code vectors (+-1) of indices, in the module's float dtype."""
+        return F.embedding(indices, self.all_codes)
+
+    def _signs(self, x: Tensor) -> tuple[Tensor, Tensor]:
         codes = torch.where(x > 0, 1.0, -1.0).to(x.dtype)
-        indices = ((codes > 0).long() * self.bit_values).sum(-1)
+        return codes, ((codes > 0).long() * self.bit_values).sum(-1)
+
+    def quantize(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``(quantized, indices)`` without losses or statistics (``encode``)."""
+        codes, indices = self._signs(x)
+        return straight_through(x, codes), indices
+
+    #: The sign needs no search.
+    search_macs: int = 0
+
+    @property
+    def loss_macs(self) -> int:
+        """Multiply-adds per row of the entropy logits ``x @ all_codes^T``, which are differentiated."""
+        return self.n_bits * self.n_codes
+
+    def forward(self, x: Tensor, weights: Tensor | None = None, with_stats: bool = True) -> QuantizerOutput:
+        codes, indices = self._signs(x)
         quantized = x + (codes - x).detach()
         commit = reduce_rows(sq_norm_rows(x - codes), weights)  # codes carry no gradient already
-        extra: dict[str, Tensor] = {}
+        losses = {"commit": commit}
+        loss = self.commit_weight * commit
+        metrics: dict[str, Tensor] = {}
         if torch.is_grad_enabled() or self.training:
             # ||x - c||^2 = ||x||^2 - 2 x.c + d: the row constant drops out of the softmax.
             logits = (2.0 / self.temperature) * (x @ self.all_codes.t())
@@ -230,10 +291,10 @@ class LookupFreeQuantizer(nn.Module):
             per_sample = reduce_rows(-(p * log_p).sum(-1), weights)
             avg_p = p.mean(0) if weights is None else (p * weights[:, None]).sum(0)
             codebook_entropy = -(avg_p * torch.log(avg_p.clamp_min(1e-12))).sum()
-            extra = {"entropy": per_sample - self.diversity_weight * codebook_entropy,
-                     "per_sample_entropy": per_sample.detach(), "codebook_entropy": codebook_entropy.detach()}
-        usage = perplexity = None
+            losses["entropy"] = per_sample - self.diversity_weight * codebook_entropy
+            loss = loss + self.entropy_weight * losses["entropy"]
+            metrics.update(per_sample_entropy=per_sample.detach(), codebook_entropy=codebook_entropy.detach())
         if self.training or with_stats:
-            _, usage, perplexity = code_statistics(indices, self.n_codes, weights)
-        return QuantizerOutput(quantized, codes, indices, commit, torch.zeros((), device=x.device),
-                               usage, perplexity, extra)
+            _, metrics["usage"], metrics["perplexity"] = code_statistics(indices, self.n_codes, weights)
+        return QuantizerOutput(losses=losses, loss=loss, metrics=metrics, quantized=quantized, codes=codes,
+                               indices=indices)
