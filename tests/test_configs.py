@@ -1,27 +1,42 @@
-"""The option files in configs/ only name options that exist (a typo would fail at the user's run)."""
+"""The option files in configs/ only name options that exist (a typo would fail at the user's run), for
+the policy type each file names, and say what the paper's settings are."""
 
 from pathlib import Path
 
 import draccus
 import pytest
 
-from lerobot_histat.policies.icrt_histat import ICRTHistatConfig
+import lerobot_policy_icrt_histat  # noqa: F401  (registers icrt_histat and act_histat)
 
-CONFIGS = sorted((Path(__file__).parents[1] / "configs").glob("*.args"))
+CONFIG_DIR = Path(__file__).parents[1] / "configs"
+CONFIGS = sorted(CONFIG_DIR.glob("*.args"))
+NOT_POLICY_FIELDS = ("--policy.type=", "--policy.device=", "--policy.push_to_hub=")
 
 
 def _options(path: Path) -> list[str]:
     return [ln.strip() for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
 
 
+def _policy_type(opts: list[str]) -> str:
+    types = [o.split("=", 1)[1] for o in opts if o.startswith("--policy.type=")]
+    assert len(types) == 1, f"expected one --policy.type, got {types}"
+    return types[0]
+
+
+def _parse(path: Path):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    opts = _options(path)
+    policy_args = [o.replace("--policy.", "--", 1) for o in opts
+                   if o.startswith("--policy.") and not o.startswith(NOT_POLICY_FIELDS)]
+    cfg_cls = PreTrainedConfig.get_choice_class(_policy_type(opts))
+    return draccus.parse(config_class=cfg_cls, args=policy_args), policy_args
+
+
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
 def test_policy_options_parse(path):
-    opts = _options(path)
-    assert "--policy.type=icrt_histat" in opts
-    policy_args = [o.replace("--policy.", "--", 1) for o in opts
-                   if o.startswith("--policy.") and not o.startswith(("--policy.type=", "--policy.device=",
-                                                                      "--policy.push_to_hub="))]
-    cfg = draccus.parse(config_class=ICRTHistatConfig, args=policy_args)
+    cfg, policy_args = _parse(path)
+    assert path.name.startswith(cfg.type + "_"), f"{path.name} configures {cfg.type}; name it {cfg.type}_*.args"
     for o in policy_args:
         key, value = o[2:].split("=", 1)
         obj = cfg
@@ -42,3 +57,26 @@ def test_train_options_are_lerobot_train_fields():
         for o in _options(path):
             top = o[2:].split("=", 1)[0].split(".")[0]
             assert top in names, f"{path.name}: {o} is not a lerobot-train option"
+
+
+def test_paper_maniskill_setting_is_act_with_histat():
+    """Table "ManiSkill" is ACT + tokenizer: S = 30 is ACT's chunk_size, 30k iterations (IV-A)."""
+    cfg, _ = _parse(CONFIG_DIR / "act_histat_paper_maniskill.args")
+    assert cfg.type == "act_histat" and cfg.tokenizer.type == "histat"
+    assert cfg.chunk_size == 30 and cfg.n_action_steps <= cfg.chunk_size
+    assert (cfg.tokenizer.latent_dim, cfg.tokenizer.n_sub_codes, cfg.tokenizer.n_codes) == (208, 64, 16)
+    assert (cfg.tokenizer.lambda_vq, cfg.tokenizer.lambda_temp) == (0.25, 0.02)
+    assert "--steps=30000" in _options(CONFIG_DIR / "act_histat_paper_maniskill.args")
+    assert not (CONFIG_DIR / "icrt_histat_paper_maniskill.args").exists()
+
+
+def test_paper_robocasa_setting_is_icrt_with_s16():
+    cfg, _ = _parse(CONFIG_DIR / "icrt_histat_paper_robocasa.args")
+    assert cfg.type == "icrt_histat" and cfg.tokenizer.type == "histat" and cfg.chunk_size == 16
+    assert "--steps=500000" in _options(CONFIG_DIR / "icrt_histat_paper_robocasa.args")
+
+
+def test_readme_lists_every_option_file():
+    readme = (CONFIG_DIR / "README.md").read_text()
+    for path in CONFIGS:
+        assert f"`{path.name}`" in readme, f"configs/README.md does not describe {path.name}"

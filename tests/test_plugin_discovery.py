@@ -1,4 +1,5 @@
-"""LeRobot finds our plugin by itself: ``register_third_party_plugins()`` in a fresh interpreter.
+"""LeRobot finds our plugin by itself: ``register_third_party_plugins()`` in a fresh interpreter registers
+both policy types (``icrt_histat``, ``act_histat``) and both env types.
 
 The check runs in a subprocess so that nothing this pytest process imported (conftest, other tests)
 can have registered our config classes already; the script also asserts that our modules are not
@@ -21,7 +22,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 
 out = {"preloaded": sorted(m for m in sys.modules if m.startswith(("lerobot_histat", "lerobot_policy_icrt")))}
-out["policy_known_before"] = "icrt_histat" in PreTrainedConfig.get_known_choices()
+out["policy_known_before"] = sorted({"icrt_histat", "act_histat"} & set(PreTrainedConfig.get_known_choices()))
 out["dist_names"] = sorted({d.metadata.get("Name") for d in importlib.metadata.distributions()
                             if (d.metadata.get("Name") or "").startswith("lerobot_policy_")})
 
@@ -31,13 +32,14 @@ register_third_party_plugins()
 from lerobot.policies.factory import get_policy_class
 out["policies"] = sorted(PreTrainedConfig.get_known_choices())
 out["envs"] = sorted(EnvConfig.get_known_choices())
-cls = get_policy_class("icrt_histat")
-out["policy_class"] = f"{cls.__module__}.{cls.__qualname__}"
-cfg_cls = PreTrainedConfig.get_choice_class("icrt_histat")
-out["config_class"] = f"{cfg_cls.__module__}.{cfg_cls.__qualname__}"
-# The processor factory LeRobot resolves by naming convention (policies/factory.py).
-proc_mod = importlib.import_module(cfg_cls.__module__.replace("configuration_", "processor_"))
-out["has_processor_factory"] = callable(getattr(proc_mod, "make_icrt_histat_pre_post_processors", None))
+for name in ("icrt_histat", "act_histat"):
+    cls = get_policy_class(name)
+    cfg_cls = PreTrainedConfig.get_choice_class(name)
+    # The processor factory LeRobot resolves by naming convention (policies/factory.py).
+    proc_mod = importlib.import_module(cfg_cls.__module__.replace("configuration_", "processor_"))
+    out[name] = {"policy_class": f"{cls.__module__}.{cls.__qualname__}",
+                 "config_class": f"{cfg_cls.__module__}.{cfg_cls.__qualname__}",
+                 "has_processor_factory": callable(getattr(proc_mod, f"make_{name}_pre_post_processors", None))}
 print("RESULT " + json.dumps(out))
 """
 
@@ -59,12 +61,13 @@ def test_register_third_party_plugins_finds_policy_and_envs():
     out = _discover()
     # Nothing of ours was loaded before discovery, so the registration below is LeRobot's doing.
     assert out["preloaded"] == [], out["preloaded"]
-    assert out["policy_known_before"] is False
+    assert out["policy_known_before"] == [], out["policy_known_before"]
     assert "lerobot_policy_icrt_histat" in out["dist_names"], out["dist_names"]
 
-    assert "icrt_histat" in out["policies"], out["policies"]
     for env_type in ("maniskill", "robosuite"):
         assert env_type in out["envs"], f"env type {env_type!r} not registered; known: {out['envs']}"
-    assert out["policy_class"] == "lerobot_histat.policies.icrt_histat.modeling_icrt_histat.ICRTHistatPolicy"
-    assert out["config_class"].endswith("configuration_icrt_histat.ICRTHistatConfig")
-    assert out["has_processor_factory"] is True
+    for name, cls in (("icrt_histat", "ICRTHistat"), ("act_histat", "ACTHistat")):
+        assert name in out["policies"], out["policies"]
+        assert out[name]["policy_class"] == f"lerobot_histat.policies.{name}.modeling_{name}.{cls}Policy"
+        assert out[name]["config_class"].endswith(f"configuration_{name}.{cls}Config")
+        assert out[name]["has_processor_factory"] is True, name

@@ -1,4 +1,5 @@
-"""Policies: ``icrt_histat`` (ICRT + action tokenizer), its decoder and observation encoder.
+"""Policies: ``icrt_histat`` (ICRT + action tokenizer) and ``act_histat`` (ACT + action tokenizer), the
+ICRT decoder and observation encoder, and the shared Hub model card builder (``model_card``).
 
-Import-light: ``import lerobot_histat.policies.icrt_histat`` registers the LeRobot policy type.
+Import-light: ``import lerobot_histat.policies.<type>`` registers that LeRobot policy type.
 """

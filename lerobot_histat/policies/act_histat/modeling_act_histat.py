@@ -1,0 +1,401 @@
+"""``act_histat``: LeRobot's ACT with its cVAE action encoder replaced by an action tokenizer.
+
+The paper's ManiSkill table ("ACT + Bin/FAST/VQ-VAE/LFQ-VAE/LipVQ-VAE/HiST-AT") says only "we modify the
+cVAE-based encoder in ACT with different action tokenizers" (Sec. IV, "Results on ManiSkill"), with
+S = 30 actions per sequence on ManiSkill (IV-A). Neither it nor LipVQ-VAE's released code (andvg3/LipVQ-VAE:
+``robomimic/algo/act.py`` runs the stock ``act`` submodule, tonyzhaozh/act ``detr/models/detr_vae.py``,
+cVAE + KL weight 20, no tokenizer) says what the decoder reads at inference. This module fixes it:
+
+What replaces what (LeRobot ACT -> act_histat):
+
+====================================  ==============================================================
+ACT (``use_vae=True``)                act_histat
+====================================  ==============================================================
+cVAE encoder input ``[CLS, state,     ``[CLS, state, e_1..e_S]`` with ``e_i = Linear(tokenizer(a)_i)``:
+Linear(a_1..a_S)]``                   the tokenizer's per-action embedding (HiST-AT: Q^A) of the S =
+                                      ``chunk_size`` most recent EXECUTED actions ``a_{t-S}..a_{t-1}``
+                                      (positions before the episode start are masked)
+z from the S TARGET actions in        z from the S PAST actions in both phases: dataset frames
+training, z = 0 at inference          ``t-S..t-1`` in training, the actions ``select_action``
+                                      returned in this episode at inference
+``ACTEncoder`` (n_vae_encoder_layers) the same ``ACTEncoder`` class and size, reused
+CLS -> (mu, log sigma^2) -> sample z  CLS -> Linear -> z (deterministic, ``latent_dim``)
+``kl_weight * KL(q(z) || N(0, I))``   the tokenizer's own loss (reconstruction + VQ/commitment
+                                      [+ temporal] terms with their lambdas), added with weight 1
+z -> encoder_latent_input_proj ->     unchanged: z enters ACT's transformer through the same
+ACT transformer -> L1 on the chunk    projection; L1 on the chunk unchanged
+====================================  ==============================================================
+
+Why the past actions, not the target chunk. ACT's cVAE can read the targets in training only because
+the KL term pulls its posterior to N(0, I), so z = 0 (the prior mean) is in-distribution at inference.
+A tokenizer has no prior: its codes of the target chunk carry the chunk nearly losslessly, so a decoder
+trained on them learns to copy, and at inference there is nothing to put in their place (z = 0 is not a
+code). The actions the policy has already executed exist in both phases and have the same
+distribution, which is also how the paper's main setting uses the tokenizer (ICRT+tokenizer embeds the
+actions of the context -- prompt and past steps -- never the ones it predicts; LipVQ-VAE's
+``robomimic/models/obs_nets.py`` tokenizes the prompt actions). The sequence length is S =
+``chunk_size`` exactly as the cVAE encoder read S actions.
+
+Training signal (as LipVQ-VAE: ``robomimic/models/vq_vae/backbone.py`` returns the quantised latent
+detached to the transformer; ``robomimic/algo/icl.py`` steps the tokenizer with its own AdamW, lr 1e-3 /
+wd 1e-4, in the same training step): with ``detach_action_tokens`` the L1
+loss trains the ACT transformer, the latent pooling and the projections; the tokenizer's loss trains
+only the tokenizer. The two sets of parameters are disjoint, so the tokenizer loss needs no extra
+weight. ``mlp``/``bin``/``fast`` have no self-supervised loss for their embeddings and are trained by
+the L1 loss (not detached). Tokenizers with dataset-fitted state (``bin``, ``fast``) are fitted on the
+training dataset's actions normalised exactly as LeRobot's pre-processor normalises them.
+
+Reuse of LeRobot's ACT: :class:`ACTHistatPolicy` subclasses ``ACTPolicy`` (queue, temporal ensembling,
+L1 loss, backbone param group), the model is LeRobot's ``ACT`` built with ``use_vae=False`` and our
+latent enters it through a forward pre-hook on ``model.encoder_latent_input_proj``, the layer ACT feeds
+its zero latent to -- the one place a different z can enter without copying ``ACT.forward``.
+
+At inference the history is what ``select_action`` returned (normalised). Code that executes other
+actions (or whole chunks from ``predict_action_chunk``) reports them with :meth:`record_executed_action`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from lerobot.configs.types import FeatureType, NormalizationMode
+from lerobot.policies.act.modeling_act import ACTEncoder, ACTPolicy, create_sinusoidal_pos_embedding
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from lerobot_histat.compat import missing_internal_error
+from lerobot_histat.policies.act_histat.configuration_act_histat import ACTHistatConfig
+from lerobot_histat.policies.model_card import PolicyCardSpec, build_model_card
+from lerobot_histat.tokenizers.base import ActionTokenizer, TokenizerOutput, make_tokenizer
+
+logger = logging.getLogger(__name__)
+
+
+class TokenizerLatentEncoder(nn.Module):
+    """ACT's cVAE encoder with the action projection replaced by a tokenizer and no sampling.
+
+    ``[CLS, Linear(state), Linear(tokenizer embeddings of S actions)]`` -> ``ACTEncoder`` (padded actions
+    masked) -> CLS output -> Linear -> ``z`` ``(B, latent_dim)``.
+    """
+
+    def __init__(self, config: ACTHistatConfig):
+        super().__init__()
+        self.config = config
+        self.tokenizer: ActionTokenizer = make_tokenizer(config.tokenizer)
+        d = config.dim_model
+        self.cls_embed = nn.Embedding(1, d)
+        self.state_proj = nn.Linear(config.robot_state_feature.shape[0], d)
+        self.token_proj = nn.Linear(self.tokenizer.embedding_dim, d)
+        self.encoder = ACTEncoder(config, is_vae_encoder=True)
+        self.latent_proj = nn.Linear(d, config.latent_dim)
+        # (S + 2, 1, D), sequence-first as ACTEncoder wants; deterministic, so not saved.
+        pos = create_sinusoidal_pos_embedding(config.chunk_size + 2, d).unsqueeze(1)
+        self.register_buffer("pos_embed", pos, persistent=False)
+
+    def forward(self, actions: Tensor, is_pad: Tensor, state: Tensor, timestamps: Tensor | None = None,
+                with_losses: bool = True) -> tuple[Tensor, TokenizerOutput | None]:
+        """``actions (B, S, A)`` normalised, ``is_pad (B, S)`` -> ``z (B, latent_dim)`` and the tokenizer
+        output (losses/metrics; ``None`` with ``with_losses=False``, the inference path)."""
+        if with_losses:
+            out = self.tokenizer(actions, timestamps, is_pad)
+            emb = out.embeddings
+        else:
+            out, emb = None, self.tokenizer.encode(actions)
+        if self.config.detach_action_tokens:
+            emb = emb.detach()
+        b = actions.shape[0]
+        tokens = torch.cat([self.cls_embed.weight.expand(b, 1, -1), self.state_proj(state)[:, None],
+                            self.token_proj(emb)], dim=1)
+        mask = torch.cat([torch.zeros(b, 2, dtype=torch.bool, device=is_pad.device), is_pad.bool()], dim=1)
+        h = self.encoder(tokens.transpose(0, 1), pos_embed=self.pos_embed, key_padding_mask=mask)
+        return self.latent_proj(h[0]), out
+
+
+class ACTHistatPolicy(ACTPolicy):
+    """LeRobot ACT whose latent ``z`` comes from an action tokenizer; see the module docstring."""
+
+    config_class = ACTHistatConfig
+    name = "act_histat"
+
+    def __init__(self, config: ACTHistatConfig, dataset_stats: dict[str, dict[str, Any]] | None = None,
+                 dataset_meta=None, **kwargs):
+        if not isinstance(config, ACTHistatConfig):
+            # from_pretrained builds the config from config.json's "type" and hands it over unchecked.
+            other = getattr(config, "type", "?")
+            raise TypeError(
+                f"ACTHistatPolicy needs an ACTHistatConfig (policy type 'act_histat'), got "
+                f"{type(config).__name__} (policy type {other!r}); load that checkpoint with its own class: "
+                f"lerobot.policies.factory.get_policy_class({other!r}).from_pretrained(path)"
+            )
+        super().__init__(config)  # validate_features, LeRobot's ACT model without the cVAE, reset()
+        if dataset_meta is not None:
+            self._check_dataset_features(dataset_meta)
+        self.action_encoder = TokenizerLatentEncoder(config)
+        self._pending_latent: Tensor | None = None
+        self._latent_fed = False
+        self.model.encoder_latent_input_proj.register_forward_pre_hook(self._feed_latent)
+
+        # Episode starts/lengths of the training dataset, for the tokenizer's timestamps (not saved).
+        self.register_buffer("episode_starts", torch.zeros(0, dtype=torch.long), persistent=False)
+        self.register_buffer("episode_lengths", torch.zeros(0, dtype=torch.long), persistent=False)
+        if dataset_meta is not None:
+            eps = dataset_meta.episodes.with_format("numpy")
+            n = int(np.max(eps["episode_index"])) + 1
+            starts, lengths = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+            starts[eps["episode_index"]] = eps["dataset_from_index"]
+            lengths[eps["episode_index"]] = eps["length"]
+            self.episode_starts, self.episode_lengths = torch.from_numpy(starts), torch.from_numpy(lengths)
+            # A checkpoint being loaded (pretrained_path) brings its fitted state in its weights.
+            if self.tokenizer.requires_fit and not self.tokenizer.is_fitted and not config.pretrained_path:
+                stats = dataset_stats if dataset_stats is not None else dataset_meta.stats
+                self._fit_tokenizer(dataset_meta, stats)
+
+    @property
+    def tokenizer(self) -> ActionTokenizer:
+        return self.action_encoder.tokenizer
+
+    # -- setup ---------------------------------------------------------------------------------------
+    def _check_dataset_features(self, meta) -> None:
+        from lerobot.utils.feature_utils import dataset_to_policy_features
+
+        feats = dataset_to_policy_features(meta.features)
+        for key, ft in {**self.config.input_features, **self.config.output_features}.items():
+            if key not in feats:
+                raise ValueError(
+                    f"the policy config has feature {key!r} but the dataset {meta.repo_id!r} does not (it has "
+                    f"{sorted(feats)}); train with a matching dataset or clear --policy.input_features"
+                )
+            if tuple(feats[key].shape) != tuple(ft.shape):
+                raise ValueError(
+                    f"feature {key!r} has shape {tuple(feats[key].shape)} in dataset {meta.repo_id!r} but "
+                    f"{tuple(ft.shape)} in the policy config; they must match (resize the data or retrain)"
+                )
+
+    def _fit_tokenizer(self, meta, stats: dict[str, dict[str, Any]] | None) -> None:
+        """Fit dataset-dependent tokenizer state on the dataset's actions, normalised as LeRobot's
+        pre-processor normalises them (same statistics, same mapping, same code). All episodes are used,
+        also under ``--dataset.episodes`` (the metadata does not say which ones lerobot-train selected)."""
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+        from lerobot.processor import NormalizerProcessorStep, TransitionKey
+        from lerobot.processor.converters import create_transition
+
+        mode = self.config.normalization_mapping.get(FeatureType.ACTION.value, NormalizationMode.IDENTITY)
+        if mode is not NormalizationMode.IDENTITY and (not stats or ACTION not in stats):
+            raise ValueError(
+                f"cannot fit the {self.config.tokenizer.type!r} tokenizer: dataset {meta.repo_id!r} has no "
+                "statistics for 'action'; compute them (LeRobot writes meta/stats.json when recording) or pass "
+                "dataset_stats=..."
+            )
+        hf = LeRobotDataset(meta.repo_id, root=meta.root).hf_dataset.with_format("numpy")
+        actions = torch.from_numpy(np.stack(hf[ACTION])).float()
+        episodes = torch.from_numpy(np.asarray(hf["episode_index"])).long()
+        normalizer = NormalizerProcessorStep(
+            features={ACTION: self.config.action_feature}, norm_map=self.config.normalization_mapping,
+            stats={ACTION: stats[ACTION]} if stats and ACTION in stats else {},
+        )
+        actions = normalizer(create_transition(action=actions))[TransitionKey.ACTION]
+        logger.info("fitting tokenizer %s on %d normalised training actions", self.config.tokenizer.type,
+                    len(actions))
+        self.tokenizer.fit(actions, episodes)
+
+    def get_optim_params(self) -> list[dict]:
+        """ACT's groups (everything / camera backbone) minus the tokenizer, which gets its own group."""
+        tok = [p for p in self.tokenizer.parameters() if p.requires_grad]
+        tok_ids = {id(p) for p in tok}
+        groups = [{**g, "params": [p for p in g["params"] if id(p) not in tok_ids]}
+                  for g in super().get_optim_params()]
+        if tok:
+            groups.append({"params": tok, "lr": self.config.tokenizer_lr,
+                           "weight_decay": self.config.tokenizer_weight_decay})
+        return groups
+
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
+        """Hub README naming the policy, the tokenizer and the dataset (rendered offline)."""
+        return build_model_card(self.config, dataset_repo_id, ACT_HISTAT_CARD, cfg=cfg,
+                                dataset_meta=dataset_meta, license=license, tags=tags)
+
+    # -- the latent ----------------------------------------------------------------------------------
+    def _feed_latent(self, module: nn.Module, args: tuple) -> tuple:
+        """Forward pre-hook of ``model.encoder_latent_input_proj``: ACT (use_vae=False) passes zeros
+        ``(B, latent_dim)``; we pass the tokenizer latent instead."""
+        if self._pending_latent is None:
+            raise RuntimeError(
+                "ACTHistatPolicy.model was called without a tokenizer latent; call the policy's forward, "
+                "select_action or predict_action_chunk instead of policy.model(...)"
+            )
+        if args[0].shape != self._pending_latent.shape:
+            raise missing_internal_error(
+                f"ACT latent of shape (batch, latent_dim) = {tuple(self._pending_latent.shape)} fed to "
+                f"encoder_latent_input_proj (it fed {tuple(args[0].shape)})"
+            )
+        self._latent_fed = True
+        return (self._pending_latent.to(args[0].dtype),)
+
+    @contextlib.contextmanager
+    def _latent(self, z: Tensor):
+        """Run LeRobot's ACT with ``z`` as its latent; refuse to go on if ACT never asked for it."""
+        self._pending_latent, self._latent_fed = z, False
+        try:
+            yield
+        finally:
+            self._pending_latent = None
+        if not self._latent_fed:  # an ACT that no longer feeds its latent through this layer
+            raise missing_internal_error("ACT.forward applying encoder_latent_input_proj to its (zero) latent")
+
+    def _history_timestamps(self, batch: dict[str, Tensor]) -> Tensor | None:
+        """``frame_index / (episode_length - 1)`` of the S history actions (HiST-AT's temporal targets).
+
+        LeRobot's pre-processor keeps ``index`` and ``episode_index``; the frame index is ``index`` minus
+        the episode's first index in the training dataset. ``None`` when that is unknown."""
+        if "episode_index" not in batch or "index" not in batch or self.episode_lengths.numel() == 0:
+            return None
+        ep = batch["episode_index"].long().reshape(-1).cpu()
+        if int(ep.max()) >= self.episode_lengths.numel():
+            return None
+        frame = batch["index"].long().reshape(-1).cpu() - self.episode_starts[ep]
+        length = self.episode_lengths[ep].float()
+        s = self.config.chunk_size
+        f = (frame[:, None] + torch.arange(-s, 0)).clamp(min=0).float()
+        f = torch.minimum(f, (length - 1)[:, None])
+        return (f / (length - 1).clamp(min=1)[:, None]).to(batch[ACTION].device)
+
+    # -- input checks --------------------------------------------------------------------------------
+    def _check_observation(self, batch: dict[str, Tensor]) -> None:
+        for key, ft in self.config.input_features.items():
+            if key not in batch:
+                raise ValueError(
+                    f"the observation has no {key!r}; the policy was trained on "
+                    f"{sorted(self.config.input_features)} (got {sorted(k for k in batch if k.startswith('observation.'))})"
+                )
+            got, want = tuple(batch[key].shape[1:]), tuple(ft.shape)
+            if got == want:
+                continue
+            if ft.type is FeatureType.VISUAL:
+                raise ValueError(
+                    f"camera {key!r} gives images of shape (C, H, W) = {got} but the policy was trained on "
+                    f"{want}; render/resize to {want[1]}x{want[2]} (lerobot-eval: --env.observation_height/width) "
+                    "or retrain on images of this size"
+                )
+            raise ValueError(
+                f"{key!r} has shape {got} per sample but the policy was trained with {want}; the environment "
+                "does not match the training dataset (check --env.obs_type / the robot and task)"
+            )
+
+    # -- training ------------------------------------------------------------------------------------
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        s = self.config.chunk_size
+        actions = batch[ACTION]
+        if actions.ndim != 3 or actions.shape[1] != 2 * s:
+            raise ValueError(
+                f"batch['action'] must have shape (B, {2 * s}, A): {s} past actions for the tokenizer then {s} "
+                f"targets (config.action_delta_indices), got {tuple(actions.shape)}; train through lerobot-train "
+                "or build delta_timestamps from config.action_delta_indices"
+            )
+        self._check_observation(batch)
+        pad = batch.get("action_is_pad")
+        if pad is None:
+            pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device)
+        ts = self._history_timestamps(batch)
+        z, tok = self.action_encoder(actions[:, :s], pad[:, :s], batch[OBS_STATE], ts)
+        with self._latent(z):
+            l1, info = super().forward({**batch, ACTION: actions[:, s:], "action_is_pad": pad[:, s:]})
+        loss = l1 + tok.loss
+        info["tokenizer_loss"] = float(tok.loss.detach())
+        info.update({f"tok_{k}": float(v.detach()) for k, v in tok.losses.items()})
+        info.update({f"tok_{k}": float(v) for k, v in tok.metrics.items()})
+        info["loss"] = float(loss.detach())
+        return loss, info
+
+    # -- inference -----------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Clear the action queue / temporal ensemble and the executed-action history."""
+        super().reset()
+        self._history = None
+        self._n_executed = 0
+
+    @torch.no_grad()
+    def record_executed_action(self, action: Tensor) -> None:
+        """Append the executed action ``(B, A)`` (normalised, as ``select_action`` returns it) to the
+        history the tokenizer reads. ``select_action`` calls this itself."""
+        if action.ndim != 2 or action.shape[1] != self.config.action_feature.shape[0]:
+            raise ValueError(f"record_executed_action expects (batch, {self.config.action_feature.shape[0]}), "
+                             f"got {tuple(action.shape)}")
+        if self._history is None:
+            self._history = action.new_zeros(action.shape[0], self.config.chunk_size, action.shape[1])
+        elif self._history.shape[0] != action.shape[0]:
+            raise ValueError(f"batch size changed from {self._history.shape[0]} to {action.shape[0]} "
+                             "mid-rollout; call policy.reset() between rollouts")
+        self._history = torch.cat([self._history[:, 1:], action[:, None].to(self._history)], dim=1)
+        self._n_executed += 1
+
+    def _history_batch(self, b: int, device) -> tuple[Tensor, Tensor]:
+        s, a = self.config.chunk_size, self.config.action_feature.shape[0]
+        if self._history is None:
+            hist = torch.zeros(b, s, a, device=device)
+        elif self._history.shape[0] != b:
+            raise ValueError(f"batch size changed from {self._history.shape[0]} to {b} mid-rollout; call "
+                             "policy.reset() between rollouts")
+        else:
+            hist = self._history.to(device)
+        n_pad = s - min(self._n_executed, s)
+        pad = (torch.arange(s, device=device) < n_pad).expand(b, s)
+        return hist, pad
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """Normalised chunk ``(B, chunk_size, A)`` conditioned on the executed-action history."""
+        self.eval()
+        self._check_observation(batch)
+        state = batch[OBS_STATE]
+        hist, pad = self._history_batch(state.shape[0], state.device)
+        z, _ = self.action_encoder(hist, pad, state, with_losses=False)
+        with self._latent(z):
+            return super().predict_action_chunk(batch)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """One normalised action ``(B, A)`` (ACT's queue or temporal ensemble); it joins the history."""
+        action = super().select_action(batch)
+        self.record_executed_action(action)
+        return action
+
+
+# What the Hub card says about this policy (lerobot_histat.policies.model_card renders it).
+ACT_HISTAT_CARD = PolicyCardSpec(
+    policy_type="act_histat",
+    title="ACT with the {tokenizer} action tokenizer",
+    summary=(
+        "This is **ACT** (Action Chunking Transformer, Zhao et al. 2023, as implemented in LeRobot) whose "
+        "cVAE action encoder is replaced by the **`{tokenizer}`** action tokenizer: {tokenizer_description}. "
+        "It is the \"ACT + tokenizer\" setting of the HiST-AT paper's ManiSkill experiments "
+        "(LeRobot policy type `act_histat`, from the `lerobot_policy_icrt_histat` plugin)."
+    ),
+    sections=(
+        ("Action latent", (
+            "ACT's cVAE encodes the *target* chunk into a latent `z` in training and uses `z = 0` at "
+            "inference. Here the tokenizer embeds the `chunk_size` most recently **executed** actions "
+            "(masked before the episode start), ACT's encoder transformer pools them into `z`, and `z` "
+            "enters ACT's transformer exactly where the cVAE latent did, in training and at inference "
+            "alike. The KL term is replaced by the tokenizer's own losses; the tokenizer has its own "
+            "optimizer parameter group. `select_action` records each returned action; code that executes "
+            "actions itself reports them with `policy.record_executed_action(action)`."
+        )),
+    ),
+    architecture_fields=(
+        "chunk_size", "n_action_steps", "dim_model", "n_heads", "dim_feedforward", "n_encoder_layers",
+        "n_decoder_layers", "n_vae_encoder_layers", "latent_dim", "dropout", "detach_action_tokens",
+        "tokenizer_lr", "tokenizer_weight_decay", "temporal_ensemble_coeff", "vision_backbone",
+    ),
+    python_class=("lerobot_histat.policies.act_histat", "ACTHistatPolicy"),
+    tags=("act", "action-chunking"),
+    citation=(
+        "HiST-AT: *A Hierarchical Spatiotemporal Action Tokenizer for In-Context Imitation Learning in "
+        "Robotics*. ACT: Zhao et al., *Learning Fine-Grained Bimanual Manipulation with Low-Cost "
+        "Hardware*, RSS 2023."
+    ),
+)
