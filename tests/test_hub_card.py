@@ -143,7 +143,8 @@ def test_model_card_names_each_tokenizer(tok):
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.factory import make_policy_config
 
-    from lerobot_histat.policies.icrt_histat.model_card import TOKENIZER_DESCRIPTIONS, build_model_card
+    from lerobot_histat.policies.icrt_histat.card import ICRT_HISTAT_CARD
+    from lerobot_histat.policies.model_card import TOKENIZER_DESCRIPTIONS, build_model_card
 
     import lerobot_policy_icrt_histat  # noqa: F401  (registers the config choices)
     from lerobot_histat.tokenizers import TokenizerConfig
@@ -152,7 +153,7 @@ def test_model_card_names_each_tokenizer(tok):
     cfg.tokenizer = TokenizerConfig.get_choice_class(tok)()
     cfg.input_features = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(8,))}
     cfg.output_features = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(7,))}
-    card = str(build_model_card(cfg, "someone/some_dataset"))
+    card = str(build_model_card(cfg, "someone/some_dataset", ICRT_HISTAT_CARD))
     assert f"tokenizer-{tok}" in card
     assert f"**`{tok}`** action tokenizer: {TOKENIZER_DESCRIPTIONS[tok]}" in card
     assert "`someone/some_dataset`" in card

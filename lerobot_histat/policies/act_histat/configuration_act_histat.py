@@ -23,23 +23,14 @@ from dataclasses import dataclass, field
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.act.configuration_act import ACTConfig
 
+from lerobot_histat.policies.config_utils import default_tokenizer, invalid_config
 from lerobot_histat.tokenizers.base import TokenizerConfig
-
-logger = logging.getLogger(__name__)
 
 
 def _invalid(message: str) -> None:
-    """Refuse a config. draccus (LeRobot's CLI parser) replaces the exception text with "Couldn't
-    instantiate class ...", so the reason is also logged, which prints it above draccus's line."""
-    logger.error("invalid act_histat config: %s", message)
-    raise ValueError(message)
+    invalid_config("act_histat", message)
 
-
-def _default_tokenizer() -> TokenizerConfig:
-    # Importing the package registers the seven tokenizer configs as draccus choices.
-    import lerobot_histat.tokenizers  # noqa: F401
-
-    return TokenizerConfig.get_choice_class("histat")()
+logger = logging.getLogger(__name__)
 
 
 @PreTrainedConfig.register_subclass("act_histat")
@@ -63,7 +54,7 @@ class ACTHistatConfig(ACTConfig):
     use_vae: bool = False
     kl_weight: float = 0.0
 
-    tokenizer: TokenizerConfig = field(default_factory=_default_tokenizer)
+    tokenizer: TokenizerConfig = field(default_factory=default_tokenizer)
     detach_action_tokens: bool = True
     tokenizer_lr: float = 1e-3
     tokenizer_weight_decay: float = 1e-4

@@ -13,6 +13,7 @@ from lerobot.configs.types import FeatureType
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
+from lerobot_histat.policies.config_utils import default_tokenizer, invalid_config
 from lerobot_histat.tokenizers.base import TokenizerConfig
 
 logger = logging.getLogger(__name__)
@@ -22,12 +23,8 @@ OBS_ENV_STATE = "observation.environment_state"
 ACTION = "action"
 
 
-def _default_tokenizer() -> TokenizerConfig:
-    # Resolved at instance creation: the HiST-AT config registers itself as the draccus choice "histat"
-    # when lerobot_histat.tokenizers is imported.
-    import lerobot_histat.tokenizers  # noqa: F401
-
-    return TokenizerConfig.get_choice_class("histat")()
+def _invalid(message: str) -> None:
+    invalid_config("icrt_histat", message)
 
 
 @PreTrainedConfig.register_subclass("icrt_histat")
@@ -125,7 +122,7 @@ class ICRTHistatConfig(PreTrainedConfig):
     backbone_group_norm: bool = True
 
     # Action tokens.
-    tokenizer: TokenizerConfig = field(default_factory=_default_tokenizer)
+    tokenizer: TokenizerConfig = field(default_factory=default_tokenizer)
     detach_action_tokens: bool = True
     tokenizer_lr: float = 1e-3
     tokenizer_weight_decay: float = 1e-4
@@ -160,30 +157,30 @@ class ICRTHistatConfig(PreTrainedConfig):
     def __post_init__(self):
         super().__post_init__()
         if self.n_obs_steps != 1:
-            raise ValueError(f"icrt_histat uses one observation per token; got n_obs_steps={self.n_obs_steps}")
+            _invalid(f"icrt_histat uses one observation per token; got n_obs_steps={self.n_obs_steps}")
         for name in ("n_query_steps", "chunk_size", "n_action_steps", "max_prompt_steps", "max_seq_len",
                      "queries_per_prompt", "prompt_library_episodes_per_task"):
             if getattr(self, name) < 1:
-                raise ValueError(f"--policy.{name} must be >= 1, got {getattr(self, name)}")
+                _invalid(f"--policy.{name} must be >= 1, got {getattr(self, name)}")
         if self.n_action_steps > self.chunk_size:
-            raise ValueError(
+            _invalid(
                 f"--policy.n_action_steps={self.n_action_steps} exceeds --policy.chunk_size={self.chunk_size}; "
                 "a chunk cannot supply more actions than it predicts"
             )
         if self.temporal_ensemble_coeff is not None and self.n_action_steps > 1:
-            raise ValueError(
+            _invalid(
                 "temporal ensembling needs a prediction every step: set --policy.n_action_steps=1 or "
                 "--policy.temporal_ensemble_coeff=null"
             )
         if self.prompt_subsample not in ("uniform", "truncate"):
-            raise ValueError(f"--policy.prompt_subsample must be 'uniform' or 'truncate', got {self.prompt_subsample!r}")
+            _invalid(f"--policy.prompt_subsample must be 'uniform' or 'truncate', got {self.prompt_subsample!r}")
         if self.prompt_sampling not in ("first", "random"):
-            raise ValueError(f"--policy.prompt_sampling must be 'first' or 'random', got {self.prompt_sampling!r}")
+            _invalid(f"--policy.prompt_sampling must be 'first' or 'random', got {self.prompt_sampling!r}")
         if not self.vision_backbone == "resnet18":
-            raise ValueError(f"only vision_backbone='resnet18' is supported, got {self.vision_backbone!r}")
+            _invalid(f"only vision_backbone='resnet18' is supported, got {self.vision_backbone!r}")
         need = 2 * ((self.max_prompt_steps if self.use_prompt else 0) + self.n_query_steps)
         if need > self.max_seq_len:
-            raise ValueError(
+            _invalid(
                 f"a training sequence has up to 2 * (max_prompt_steps + n_query_steps) = {need} tokens but "
                 f"max_seq_len={self.max_seq_len}; raise --policy.max_seq_len or lower --policy.max_prompt_steps"
             )

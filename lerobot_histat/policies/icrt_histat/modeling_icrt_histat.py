@@ -37,6 +37,7 @@ from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 from lerobot.policies.pretrained import PreTrainedPolicy
 
 from lerobot_histat.datasets.prompt_bank import PromptBankError
+from lerobot_histat.policies.icrt_histat.card import ICRT_HISTAT_CARD
 from lerobot_histat.policies.icrt_histat.configuration_icrt_histat import (
     ACTION,
     OBS_ENV_STATE,
@@ -44,6 +45,7 @@ from lerobot_histat.policies.icrt_histat.configuration_icrt_histat import (
     ICRTHistatConfig,
 )
 from lerobot_histat.policies.icrt_histat.processor_icrt_histat import ACTION_TIMESTAMPS, PROMPT, PROMPT_INDEX
+from lerobot_histat.policies.model_card import build_model_card
 from lerobot_histat.policies.observation_encoder import ObservationEncoder, ObservationShapeError, mlp
 from lerobot_histat.policies.transformer import CausalDecoder, DecoderConfig, RolloutContext
 from lerobot_histat.tokenizers.base import TokenizerOutput, make_tokenizer
@@ -245,9 +247,7 @@ class ICRTHistatPolicy(PreTrainedPolicy):
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
         """Hub README: what the policy is, which tokenizer, which dataset (rendered offline; LeRobot's
         default card validates over HTTP and does not mention the tokenizer)."""
-        from lerobot_histat.policies.icrt_histat.model_card import build_model_card
-
-        return build_model_card(self.config, dataset_repo_id, cfg=cfg, dataset_meta=dataset_meta,
+        return build_model_card(self.config, dataset_repo_id, ICRT_HISTAT_CARD, cfg=cfg, dataset_meta=dataset_meta,
                                 license=license, tags=tags)
 
     # -- training ------------------------------------------------------------------------------------
