@@ -1,28 +1,25 @@
-"""CPU latency of the icrt_histat policy against LeRobot's ACT, measured in the same run.
+"""CPU latency of icrt_histat's ``select_action`` against LeRobot's ACT, measured in the same run.
 
-What is measured (all on the CPU, ``torch.get_num_threads()`` threads, printed with the machine):
+What is measured (on the CPU, ``--threads`` torch threads, default 1; printed with the machine):
 
-1. ``select_action`` per step with the DEFAULT icrt_histat model config and state observations
-   (``observation.state`` + ``observation.environment_state``), for prompts of 100 and 400 steps: after
-   ``reset()`` + ``set_prompt()`` the first call (prompt encoding into the KV cache) is timed on its own,
-   then N further calls, one per new observation; median and p90 per step. Only the prompt/context caps
-   are raised from the defaults (``max_prompt_steps``, ``max_seq_len``) so that a 400-step prompt plus the
-   N steps fit without truncation; the network is the default one.
-2. Baseline: LeRobot's ``ACTPolicy`` with its default config and the same observation/action sizes,
-   ``select_action`` with its action queue (one network call per ``n_action_steps``=100 steps), average
-   (mean) per step over the same N steps -- and its median/p90 too.
-3. One full training step (forward + backward + optimizer step + zero_grad, the policy's own param
-   groups and AdamW preset) of icrt_histat for each of the seven tokenizers, on one fixed batch drawn by
-   LeRobot's DataLoader from a synthetic state-only LeRobotDataset (the prompt-bank draw is part of the
-   step). Tokenizers are timed round-robin so that drift hits all alike; samples/s = batch / median step.
-   The HiST-AT / LipVQ-VAE ratio is paired: the two run back to back in each round (alternating order)
-   and the target uses the median of the per-round ratios.
+1. LeRobot ``ACTPolicy``, default config (chunk 100, a queue of ``n_action_steps`` = 100: one network call
+   per 100 steps, so the median step is a queue pop), with the same observation/action sizes.
+2. LeRobot ACT doing what icrt_histat does by default: a network call every step (``chunk_size=16``,
+   ``n_action_steps=1``, ``temporal_ensemble_coeff=0.01``).
+3. ``icrt_histat`` with its DEFAULT model and inference settings, state observations, prompts of 100 and
+   400 steps handed in through the pre-processor (``use_prompts``): the first call after ``reset()`` (which
+   encodes the prompt into the KV cache) is timed on its own, then N further calls, one per new
+   observation. Only the prompt/context caps are raised (``max_prompt_steps``, ``max_seq_len``) so that a
+   400-step prompt fits; the network is the default one. Observations are pre-processed outside the timed
+   region for both policies (the pre-processor's cost is the same kind for both).
+4. One training step (forward + backward + AdamW) of icrt_histat per tokenizer on a fixed pre-processed
+   batch; the HiST-AT / LipVQ-VAE ratio is paired per round (alternating order).
 
-Targets: (1) <= 5 ms per step with a 100-step prompt; 400-step <= 1.5x the 100-step; (3) HiST-AT step
-<= 1.05x the LipVQ-VAE step.
+Targets: (3) median step with a 100-step prompt <= 1.5x ACT's queue-pop median (1) of the same run;
+400-step prompt <= 1.5x the 100-step one; (4) HiST-AT step <= 1.05x the LipVQ-VAE step.
 
     python benchmarks/policy_latency.py            # full run
-    python benchmarks/policy_latency.py --quick    # fewer repetitions (about a minute)
+    python benchmarks/policy_latency.py --quick    # fewer repetitions
 
 Writes ``results/policy_latency.json``.
 """
@@ -34,6 +31,7 @@ import json
 import logging
 import os
 import platform
+import subprocess
 import sys
 import tempfile
 import time
@@ -48,219 +46,147 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-logger = logging.getLogger("policy_latency")
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))  # the synthetic dataset writer the tests use
 
 STATE_DIM, ENV_DIM, ACTION_DIM = 8, 10, 7
 TOKENIZERS = ("histat", "lipvq", "vq", "lfq", "fast", "bin", "mlp")
-RESULTS = Path(__file__).resolve().parents[1] / "results" / "policy_latency.json"
+RESULTS = REPO / "results" / "policy_latency.json"
 
 
-# -- helpers ------------------------------------------------------------------------------------------
 def machine_info() -> dict:
-    cpu = cpu_model(platform.processor() or "unknown")
-    import subprocess
-
     import lerobot
 
-    try:  # which code was measured (the working tree may also have uncommitted edits: "dirty")
-        repo = Path(__file__).resolve().parents[1]
-        commit = subprocess.run(["git", "-C", str(repo), "describe", "--always", "--dirty"], capture_output=True,
+    try:
+        commit = subprocess.run(["git", "-C", str(REPO), "describe", "--always", "--dirty"], capture_output=True,
                                 text=True, timeout=10).stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         commit = "unknown"
-    return {
-        "git": commit,
-        "cpu": cpu,
-        "load_average_1_5_15min": list(os.getloadavg()),
-        "cpu_count": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-        "torch": torch.__version__,
-        "lerobot": lerobot.__version__,
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-    }
+    return {"git": commit, "cpu": cpu_model(platform.processor() or "unknown"),
+            "load_average_1_5_15min": list(os.getloadavg()), "cpu_count": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(), "torch": torch.__version__, "lerobot": lerobot.__version__,
+            "python": platform.python_version()}
 
 
-def clock() -> tuple[float, float]:
-    """(wall, CPU) seconds. CPU time (this process, all threads) is what the work itself cost; on a
-    machine shared with other jobs the wall time also counts the time the scheduler gave them."""
-    return time.perf_counter(), time.process_time()
+def summary_ms(times: list[float]) -> dict:
+    a = np.asarray(times, dtype=np.float64) * 1e3
+    return {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)), "mean_ms": float(a.mean()),
+            "n": int(a.size)}
 
 
-def since(t0: tuple[float, float]) -> tuple[float, float]:
-    w, c = clock()
-    return w - t0[0], c - t0[1]
+def dataset(root: Path, episode_len: int):
+    from synthetic_data import write_synthetic_dataset
+
+    return write_synthetic_dataset(root, f"local/latency_{episode_len}", n_tasks=1, episodes_per_task=2,
+                                   episode_len=episode_len, state_dim=STATE_DIM, action_dim=ACTION_DIM, camera=None,
+                                   env_state_dim=ENV_DIM, fps=10, seed=0)
 
 
-def summary_ms(times: list[tuple[float, float]]) -> dict:
-    """median/p90/mean of wall time, and the same of CPU time (``cpu_*``), in ms."""
-    a = np.asarray(times, dtype=np.float64).reshape(-1, 2) * 1e3
-    out = {}
-    for prefix, col in (("", a[:, 0]), ("cpu_", a[:, 1])):
-        out |= {f"{prefix}median_ms": float(np.median(col)), f"{prefix}p90_ms": float(np.percentile(col, 90)),
-                f"{prefix}mean_ms": float(col.mean())}
-    out["n"] = int(a.shape[0])
+def observations(ds, n: int) -> list[dict]:
+    """Raw observations (as lerobot-eval hands them to the pre-processor) of the dataset's frames."""
+    out = []
+    for i in range(n):
+        f = ds[i % len(ds)]
+        out.append({**{k: v[None] for k, v in f.items() if k.startswith("observation.")}, "task": [f["task"]]})
     return out
 
 
-def features():
-    from lerobot.configs.types import FeatureType, PolicyFeature
-
-    inputs = {
-        "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
-        "observation.environment_state": PolicyFeature(type=FeatureType.ENV, shape=(ENV_DIM,)),
-    }
-    outputs = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
-    return inputs, outputs
-
-
-def unit_stats() -> dict:
-    """mean 0 / std 1 / min -1 / max 1 statistics: the benchmark's observations are already standardised."""
-    out = {}
-    for key, dim in (("observation.state", STATE_DIM), ("observation.environment_state", ENV_DIM),
-                     ("action", ACTION_DIM)):
-        out[key] = {"mean": np.zeros(dim, np.float32), "std": np.ones(dim, np.float32),
-                    "min": -np.ones(dim, np.float32), "max": np.ones(dim, np.float32)}
-    return out
-
-
-def observations(n: int, seed: int) -> list[dict]:
-    g = torch.Generator().manual_seed(seed)
-    return [{"observation.state": torch.randn(1, STATE_DIM, generator=g),
-             "observation.environment_state": torch.randn(1, ENV_DIM, generator=g)} for _ in range(n)]
-
-
-def time_select_action(policy, obs: list[dict]) -> list[tuple[float, float]]:
+def time_steps(policy, batches: list[dict]) -> list[float]:
     times = []
     with torch.inference_mode():
-        for o in obs:
-            t0 = clock()
-            policy.select_action(o)
-            times.append(since(t0))
+        for b in batches:
+            t0 = time.perf_counter()
+            policy.select_action(b)
+            times.append(time.perf_counter() - t0)
     return times
 
 
-# -- 1. icrt_histat select_action -------------------------------------------------------------------
-def icrt_policy(max_prompt: int, n_steps: int):
-    import lerobot_policy_icrt_histat  # noqa: F401  (registers icrt_histat)
-    from lerobot_histat.policies.icrt_histat import ICRTHistatConfig, ICRTHistatPolicy
-
-    inputs, outputs = features()
-    cfg = ICRTHistatConfig(device="cpu", max_prompt_steps=max_prompt,
-                           max_seq_len=2 * (max_prompt + n_steps + 8))
-    cfg.input_features, cfg.output_features = inputs, outputs
-    return ICRTHistatPolicy(cfg, dataset_stats=unit_stats()).eval()
-
-
-def bench_icrt_select(prompt_lens: tuple[int, ...], n_steps: int, repeats: int) -> dict:
-    policy = icrt_policy(max(prompt_lens), n_steps)
-    cfg = policy.config
-    res = {"config": {k: getattr(cfg, k) for k in ("d_model", "n_layers", "n_heads", "chunk_size",
-                                                  "n_action_steps", "temporal_ensemble_coeff", "max_seq_len")},
-           "tokenizer": cfg.tokenizer.type}
-    g = torch.Generator().manual_seed(0)
-    for m in prompt_lens:
-        prompt = {"states": torch.randn(m, STATE_DIM, generator=g), "env_states": torch.randn(m, ENV_DIM, generator=g),
-                  "actions": torch.randn(m, ACTION_DIM, generator=g).clamp(-2, 2)}
-        first, steps = [], []
-        for r in tqdm(range(repeats), desc=f"icrt select_action, prompt {m}", leave=False):
-            obs = observations(n_steps + 1, seed=r)
-            policy.set_prompt(**prompt)  # also reset()s
-            with torch.inference_mode():
-                t0 = clock()
-                policy.select_action(obs[0])  # encodes the prompt into the KV cache
-                first.append(since(t0))
-            steps += time_select_action(policy, obs[1:])
-        res[f"prompt_{m}"] = {"first_call_incl_prompt_encoding": summary_ms(first), "per_step": summary_ms(steps)}
-    return res
-
-
-# -- 2. ACT baseline ---------------------------------------------------------------------------------
-def bench_act(n_steps: int, repeats: int) -> dict:
+# -- 1./2. ACT ---------------------------------------------------------------------------------------
+def bench_act(ds, n_steps: int, repeats: int, **overrides) -> dict:
     from lerobot.policies.act.configuration_act import ACTConfig
     from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+    from lerobot.configs.types import FeatureType
 
-    inputs, outputs = features()
-    cfg = ACTConfig(device="cpu")
-    cfg.input_features, cfg.output_features = inputs, outputs
+    cfg = ACTConfig(device="cpu", **overrides)
+    feats = dataset_to_policy_features(ds.meta.features)
+    cfg.output_features = {k: f for k, f in feats.items() if f.type is FeatureType.ACTION}
+    cfg.input_features = {k: f for k, f in feats.items() if f.type is not FeatureType.ACTION}
     policy = ACTPolicy(cfg).eval()
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    batches = [pre(o) for o in observations(ds, n_steps)]
     steps = []
-    for r in tqdm(range(repeats), desc="ACT select_action", leave=False):
+    for _ in tqdm(range(repeats), desc=f"ACT {overrides or 'default'}", leave=False):
         policy.reset()
-        steps += time_select_action(policy, observations(n_steps, seed=r))
-    return {"config": {"dim_model": cfg.dim_model, "chunk_size": cfg.chunk_size, "n_action_steps": cfg.n_action_steps},
+        steps += time_steps(policy, batches)
+    return {"config": {"chunk_size": cfg.chunk_size, "n_action_steps": cfg.n_action_steps,
+                       "temporal_ensemble_coeff": cfg.temporal_ensemble_coeff, "dim_model": cfg.dim_model},
             "per_step": summary_ms(steps)}
 
 
-# -- 3. training step per tokenizer ------------------------------------------------------------------
-def training_setup(tok: str, ds_root: Path, repo_id: str, batch_size: int):
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-    from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
+# -- 3. icrt_histat select_action ---------------------------------------------------------------------
+def bench_icrt_select(tmp: Path, prompt_lens: tuple[int, ...], n_steps: int, repeats: int) -> dict:
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     import lerobot_policy_icrt_histat  # noqa: F401
+    from lerobot_histat.policies.icrt_histat import ICRTHistatConfig, use_prompts
+
+    res = {}
+    for m in prompt_lens:
+        ds = dataset(tmp / f"p{m}", m)
+        cfg = ICRTHistatConfig(device="cpu", max_prompt_steps=m, max_seq_len=2 * (m + 64))
+        policy = make_policy(cfg, ds_meta=ds.meta).eval()
+        pre, _ = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+        use_prompts(pre, dataset=ds, episodes=[0])
+        batches = [pre(o) for o in observations(ds, n_steps + 1)]
+        first, steps = [], []
+        for _ in tqdm(range(repeats), desc=f"icrt_histat select_action, prompt {m}", leave=False):
+            policy.reset()
+            with torch.inference_mode():
+                t0 = time.perf_counter()
+                policy.select_action(batches[0])  # chooses the prompt and encodes it into the KV cache
+                first.append(time.perf_counter() - t0)
+            steps += time_steps(policy, batches[1:])
+        res[f"prompt_{m}"] = {"first_call_incl_prompt_encoding": summary_ms(first), "per_step": summary_ms(steps)}
+        res["config"] = {k: getattr(cfg, k) for k in ("d_model", "n_layers", "n_heads", "chunk_size", "n_query_steps",
+                                                     "n_action_steps", "temporal_ensemble_coeff")}
+        res["tokenizer"] = cfg.tokenizer.type
+    return res
+
+
+# -- 4. training step per tokenizer ------------------------------------------------------------------
+def bench_training(tmp: Path, batch_size: int, rounds: int, steps_per_round: int) -> dict:
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
+
     from lerobot_histat.tokenizers import TokenizerConfig
 
-    meta = LeRobotDatasetMetadata(repo_id, root=ds_root)
-    cfg = make_policy_config("icrt_histat", device="cpu", tokenizer=TokenizerConfig.get_choice_class(tok)())
-    policy = make_policy(cfg, ds_meta=meta)
-    pre, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
-    ds = LeRobotDataset(repo_id, root=ds_root, delta_timestamps=resolve_delta_timestamps(cfg, meta))
-    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=True,
-                                         generator=torch.Generator().manual_seed(0))
-    batch = pre(next(iter(loader)))
-    optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
-    policy.train()
-    return policy, optimizer, batch, cfg.get_optimizer_preset().grad_clip_norm
+    ds = dataset(tmp / "train", 60)
+    setups = {}
+    for tok in tqdm(TOKENIZERS, desc="building policies", leave=False):
+        cfg = make_policy_config("icrt_histat", device="cpu", tokenizer=TokenizerConfig.get_choice_class(tok)())
+        policy = make_policy(cfg, ds_meta=ds.meta)
+        pre, _ = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+        wds = LeRobotDataset(ds.repo_id, root=ds.root, delta_timestamps=resolve_delta_timestamps(cfg, ds.meta))
+        loader = torch.utils.data.DataLoader(wds, batch_size=batch_size, shuffle=True,
+                                             generator=torch.Generator().manual_seed(0))
+        setups[tok] = (policy.train(), cfg.get_optimizer_preset().build(policy.get_optim_params()),
+                       pre(next(iter(loader))))
+        step(*setups[tok])
 
-
-def train_step(policy, optimizer, batch, clip: float) -> tuple[float, float]:
-    t0 = clock()
-    loss, _ = policy.forward(batch)
-    loss.backward()
-    torch.nn.utils.clip_grad_norm_(policy.parameters(), clip)
-    optimizer.step()
-    optimizer.zero_grad()
-    return since(t0)
-
-
-def bench_training(batch_size: int, rounds: int, steps_per_round: int, warmup: int) -> dict:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from synthetic_data import write_synthetic_dataset
-
-    repo_id = "local/bench_policy_latency"
-    with tempfile.TemporaryDirectory() as tmp:
-        root = Path(tmp) / "ds"
-        write_synthetic_dataset(root, repo_id, n_tasks=4, episodes_per_task=4, episode_len=60,
-                                state_dim=STATE_DIM, action_dim=ACTION_DIM, camera=None, env_state_dim=ENV_DIM,
-                                fps=10, seed=0)
-        setups = {}
-        for tok in tqdm(TOKENIZERS, desc="building policies", leave=False):
-            setups[tok] = training_setup(tok, root, repo_id, batch_size)
-            for _ in range(warmup):
-                train_step(*setups[tok])
-        times: dict[str, list[tuple[float, float]]] = {t: [] for t in TOKENIZERS}
-        # Paired HiST-AT / LipVQ-VAE measurement: within each round the two run back to back (order
-        # alternating between rounds), so a burst of load from other processes hits both; the target uses
-        # the median of the per-round ratios.
-        pair_ratios: list[tuple[float, float]] = []
-        for r in tqdm(range(rounds), desc="training steps (round-robin)", leave=False):
-            order = list(TOKENIZERS) if r % 2 == 0 else list(reversed(TOKENIZERS))
-            order.remove("lipvq")
-            order.insert(order.index("histat") + (1 if r % 2 == 0 else 0), "lipvq")
-            per_round = {}
-            for tok in order:
-                per_round[tok] = [train_step(*setups[tok]) for _ in range(steps_per_round)]
-                times[tok] += per_round[tok]
-            h, l_ = np.median(per_round["histat"], axis=0), np.median(per_round["lipvq"], axis=0)
-            pair_ratios.append((float(h[0] / l_[0]), float(h[1] / l_[1])))
-        prompt_steps = float(setups["histat"][0].forward(setups["histat"][2])[1].get("prompt_steps", float("nan")))
-    pr = np.asarray(pair_ratios)
-    out = {"batch_size": batch_size, "prompt_steps": prompt_steps, "rounds": rounds,
-           "steps_per_round": steps_per_round, "per_tokenizer": {},
-           "histat_over_lipvq_paired": {"median": float(np.median(pr[:, 0])),
-                                        "iqr": [float(np.percentile(pr[:, 0], 25)), float(np.percentile(pr[:, 0], 75))],
-                                        "cpu_median": float(np.median(pr[:, 1])), "per_round": pair_ratios}}
+    times: dict[str, list[float]] = {t: [] for t in TOKENIZERS}
+    ratios = []
+    for r in tqdm(range(rounds), desc="training steps (round-robin)", leave=False):
+        order = list(TOKENIZERS) if r % 2 == 0 else list(reversed(TOKENIZERS))
+        per = {}
+        for tok in order:
+            per[tok] = [step(*setups[tok]) for _ in range(steps_per_round)]
+            times[tok] += per[tok]
+        ratios.append(float(np.median(per["histat"]) / np.median(per["lipvq"])))
+    out = {"batch_size": batch_size, "per_tokenizer": {},
+           "histat_over_lipvq_paired": {"median": float(np.median(ratios)), "per_round": ratios}}
     for tok in TOKENIZERS:
         s = summary_ms(times[tok])
         s["samples_per_s"] = batch_size / (s["median_ms"] / 1e3)
@@ -268,85 +194,68 @@ def bench_training(batch_size: int, rounds: int, steps_per_round: int, warmup: i
     return out
 
 
-# -- report ------------------------------------------------------------------------------------------
-def evaluate_targets(act: dict, icrt: dict, train: dict) -> dict:
-    """The three targets, on wall time (``met``) and on CPU time (``met_cpu``, robust to other jobs)."""
-    p100, p400 = icrt["prompt_100"]["per_step"], icrt["prompt_400"]["per_step"]
-    tok = train["per_tokenizer"]
-    out = {"select_action_100_prompt_le_5ms": {"target": 5.0}, "prompt_400_vs_100_le_1.5x": {"target": 1.5},
-           "train_step_histat_vs_lipvq_le_1.05x": {"target": 1.05}}
-    for prefix, suffix in (("", ""), ("cpu_", "_cpu")):
-        m = f"{prefix}median_ms"
-        r400 = p400[m] / p100[m]
-        paired = train["histat_over_lipvq_paired"]
-        rtrain = paired["median"] if prefix == "" else paired["cpu_median"]
-        out["select_action_100_prompt_le_5ms"].update({f"value_ms{suffix}": p100[m], f"met{suffix}": p100[m] <= 5.0})
-        out["prompt_400_vs_100_le_1.5x"].update({f"ratio{suffix}": r400, f"met{suffix}": r400 <= 1.5})
-        out["train_step_histat_vs_lipvq_le_1.05x"].update({f"ratio{suffix}": rtrain, f"met{suffix}": rtrain <= 1.05})
-    return out
-
-
-def print_report(act: dict, icrt: dict, train: dict, targets: dict) -> None:
-    a = act["per_step"]
-    print("\nselect_action per step (ms)          wall: median    p90   mean | CPU: median    p90   mean | mean vs ACT")
-    print(f"  ACT (default, action queue)          {a['median_ms']:8.3f} {a['p90_ms']:6.2f} {a['mean_ms']:6.2f} |"
-          f"  {a['cpu_median_ms']:8.3f} {a['cpu_p90_ms']:6.2f} {a['cpu_mean_ms']:6.2f} |   1.00x")
-    for m in (100, 400):
-        s, f = icrt[f"prompt_{m}"]["per_step"], icrt[f"prompt_{m}"]["first_call_incl_prompt_encoding"]
-        print(f"  icrt_histat, {m:3d}-step prompt         {s['median_ms']:8.3f} {s['p90_ms']:6.2f} {s['mean_ms']:6.2f} |"
-              f"  {s['cpu_median_ms']:8.3f} {s['cpu_p90_ms']:6.2f} {s['cpu_mean_ms']:6.2f} |"
-              f" {s['mean_ms'] / a['mean_ms']:6.2f}x  (prompt encoding + 1st step: {f['median_ms']:.1f} ms wall)")
-    tok = train["per_tokenizer"]
-    print(f"\ntraining step (fwd+bwd+AdamW), batch {train['batch_size']}, prompt {train['prompt_steps']:.0f} steps")
-    print("  tokenizer   wall median ms   p90   samples/s  vs lipvq | CPU median ms  vs lipvq")
-    for t in TOKENIZERS:
-        s = tok[t]
-        print(f"  {t:8s}   {s['median_ms']:13.1f} {s['p90_ms']:7.1f} {s['samples_per_s']:9.1f}"
-              f"   {s['median_ms'] / tok['lipvq']['median_ms']:6.3f}x | {s['cpu_median_ms']:13.1f}"
-              f"   {s['cpu_median_ms'] / tok['lipvq']['cpu_median_ms']:6.3f}x")
-    pr = train["histat_over_lipvq_paired"]
-    print(f"  HiST-AT / LipVQ-VAE, paired per round: median {pr['median']:.3f}x (IQR {pr['iqr'][0]:.3f}-"
-          f"{pr['iqr'][1]:.3f}, {len(pr['per_round'])} rounds); CPU time {pr['cpu_median']:.3f}x")
-    print("\ntargets                                     wall                 CPU time")
-    for name, t in targets.items():
-        key = "value_ms" if "value_ms" in t else "ratio"
-        print(f"  {name:38s} {t[key]:8.3f} {'MET' if t['met'] else 'NOT MET':8s}  {t[key + '_cpu']:8.3f} "
-              f"{'MET' if t['met_cpu'] else 'NOT MET':8s} (target {t['target']})")
+def step(policy, optimizer, batch) -> float:
+    t0 = time.perf_counter()
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    optimizer.step()
+    optimizer.zero_grad()
+    return time.perf_counter() - t0
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="fewer repetitions (about a minute)")
-    ap.add_argument("--steps", type=int, default=None, help="select_action steps timed per rollout")
-    ap.add_argument("--threads", type=int, default=1,
-                    help="torch intra-op threads (default 1: batch-1 control is latency-bound, and 2 threads stall "
-                         "when other processes share the cores)")
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     import datasets as hf_datasets
 
-    hf_datasets.disable_progress_bars()  # the synthetic dataset writer's per-episode "Map" bars
-
-    n_steps = args.steps or (50 if args.quick else 100)
-    repeats = 2 if args.quick else 5
+    hf_datasets.disable_progress_bars()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    n_steps, repeats = (50, 2) if args.quick else (100, 5)
     info = machine_info()
     print(f"machine: {info['cpu']} | {info['cpu_count']} cores, torch threads {info['torch_threads']} | "
           f"torch {info['torch']} | lerobot {info['lerobot']} | load avg {info['load_average_1_5_15min']}")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        act_ds = dataset(tmp / "act", 120)
+        act_queue = bench_act(act_ds, n_steps, repeats)
+        act_ens = bench_act(act_ds, n_steps, repeats, chunk_size=16, n_action_steps=1, temporal_ensemble_coeff=0.01)
+        icrt = bench_icrt_select(tmp, (100, 400), n_steps, repeats)
+        train = bench_training(tmp, batch_size=8, rounds=3 if args.quick else 10, steps_per_round=2 if args.quick else 3)
 
-    act = bench_act(n_steps, repeats)
-    icrt = bench_icrt_select((100, 400), n_steps, repeats)
-    train = bench_training(batch_size=8, rounds=3 if args.quick else 10, steps_per_round=2 if args.quick else 3,
-                           warmup=1 if args.quick else 2)
-
-    targets = evaluate_targets(act, icrt, train)
-    print_report(act, icrt, train, targets)
-    result = {"machine": info, "command": " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]),
-              "quick": args.quick, "select_action_steps": n_steps, "repeats": repeats,
-              "load_average_at_end": list(os.getloadavg()),
-              "act_baseline": act, "icrt_histat_select_action": icrt, "training_step": train, "targets": targets}
+    q, e = act_queue["per_step"]["median_ms"], act_ens["per_step"]["median_ms"]
+    p100, p400 = icrt["prompt_100"]["per_step"]["median_ms"], icrt["prompt_400"]["per_step"]["median_ms"]
+    ratio = train["histat_over_lipvq_paired"]["median"]
+    targets = {
+        "select_action_100_prompt_le_1.5x_act_queue_pop": {"value_ms": p100, "act_queue_ms": q,
+                                                           "ratio": p100 / q, "met": p100 <= 1.5 * q},
+        "prompt_400_vs_100_le_1.5x": {"ratio": p400 / p100, "met": p400 <= 1.5 * p100},
+        "train_step_histat_vs_lipvq_le_1.05x": {"ratio": ratio, "met": ratio <= 1.05},
+    }
+    print("\nselect_action per step (ms)                      median     p90    mean   vs ACT queue pop")
+    for name, r in (("ACT default (queue of 100: a pop)", act_queue), ("ACT chunk 16, ensemble (net every step)", act_ens)):
+        s = r["per_step"]
+        print(f"  {name:44s} {s['median_ms']:7.3f} {s['p90_ms']:7.3f} {s['mean_ms']:7.3f}   {s['median_ms'] / q:5.2f}x")
+    for m in (100, 400):
+        s, f = icrt[f"prompt_{m}"]["per_step"], icrt[f"prompt_{m}"]["first_call_incl_prompt_encoding"]
+        print(f"  icrt_histat default, {m:3d}-step prompt           {s['median_ms']:7.3f} {s['p90_ms']:7.3f} "
+              f"{s['mean_ms']:7.3f}   {s['median_ms'] / q:5.2f}x  (prompt encoding + first step {f['median_ms']:.1f} ms)")
+    print(f"  (ACT with a network call every step: {e / p100:.1f}x icrt_histat's step)")
+    tok = train["per_tokenizer"]
+    print(f"\ntraining step (fwd+bwd+AdamW), batch {train['batch_size']}")
+    for t in TOKENIZERS:
+        s = tok[t]
+        print(f"  {t:8s} {s['median_ms']:8.1f} ms  {s['samples_per_s']:7.1f} samples/s  {s['median_ms'] / tok['lipvq']['median_ms']:5.3f}x lipvq")
+    print("\ntargets")
+    for name, t in targets.items():
+        print(f"  {name:48s} {t['ratio']:6.3f}  {'MET' if t['met'] else 'NOT MET'}")
+    result = {"machine": info, "command": " ".join(["benchmarks/policy_latency.py", *(argv or sys.argv[1:])]),
+              "load_average_at_end": list(os.getloadavg()), "act_queue": act_queue, "act_ensemble_every_step": act_ens,
+              "icrt_histat_select_action": icrt, "training_step": train, "targets": targets}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2, default=float))
     print(f"\nwrote {args.out}")
@@ -354,4 +263,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

@@ -4,7 +4,9 @@ __version__ = "0.1.0"
 
 
 def register() -> None:
-    """Register our LeRobot config choices (policy ``icrt_histat``, env types ``maniskill`` and
-    ``robosuite``). LeRobot calls this through its plugin discovery (``lerobot_policy_icrt_histat``)."""
+    """Register our LeRobot config choices (policies ``icrt_histat`` and ``act_histat``, env types
+    ``maniskill`` and ``robosuite``). LeRobot calls this through its plugin discovery
+    (``lerobot_policy_icrt_histat``)."""
     import lerobot_histat.envs  # noqa: F401
+    import lerobot_histat.policies.act_histat  # noqa: F401
     import lerobot_histat.policies.icrt_histat  # noqa: F401

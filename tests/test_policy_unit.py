@@ -480,3 +480,35 @@ def test_policy_reads_its_prompt(tmp_path):
             wrong.append(policy.forward(pre(dict(b, task_index=(b["task_index"] + 1) % 4)))[1]["l1_loss"])
     r, w = sum(right) / len(right), sum(wrong) / len(wrong)
     assert w > 2 * r, f"prompt barely matters: right-task L1 {r:.4f}, wrong-task L1 {w:.4f}"
+
+
+def test_chunk_ensembler_equals_lerobot_act_and_strides():
+    """With a chunk every step the ensemble is LeRobot's ACTTemporalEnsembler; with a chunk every k steps the
+    action of step t averages exactly the stored chunks that cover t (oldest weighted exp(0))."""
+    from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
+
+    from lerobot_histat.policies.icrt_histat.modeling_icrt_histat import ChunkEnsembler
+
+    torch.manual_seed(0)
+    chunks = [torch.randn(2, 5, 3) for _ in range(9)]
+    for coeff in (-0.05, 0.01):
+        ref, ours = ACTTemporalEnsembler(coeff, 5), ChunkEnsembler(coeff, 5)
+        for c in chunks:
+            expected = ref.update(c)
+            ours.add(c)
+            torch.testing.assert_close(ours.next_action(), expected, atol=1e-6, rtol=0)
+    ens = ChunkEnsembler(-0.5, 5)
+    got = []
+    for t in range(9):
+        if t % 2 == 0:
+            ens.add(chunks[t])
+        got.append(ens.next_action())
+    # step 5: chunks from steps 2 and 4 cover it (their offsets 3 and 1); the one from step 0 ended at 4.
+    w = torch.exp(torch.tensor([0.0, 0.5]))
+    expected = (w[0] * chunks[2][:, 3] + w[1] * chunks[4][:, 1]) / w.sum()
+    torch.testing.assert_close(got[5], expected, atol=1e-6, rtol=0)
+    ens = ChunkEnsembler(0.0, 2)
+    ens.add(chunks[0])
+    ens.next_action(), ens.next_action()
+    with pytest.raises(RuntimeError, match="n_action_steps"):
+        ens.next_action()

@@ -86,30 +86,55 @@ def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
 
 
 class KVCache:
-    """Per-layer keys/values ``(B, H, T, Dh)`` plus the validity mask ``(B, T)`` of the cached tokens."""
+    """Per-layer keys/values ``(B, H, T, Dh)`` plus the validity mask ``(B, T)`` of the cached tokens.
 
-    def __init__(self, n_layers: int):
+    ``capacity=None`` grows by concatenation (differentiable: training shares a prompt's cache this way).
+    With a ``capacity`` (inference), keys/values are written in place into buffers of that many tokens, so a
+    rollout step copies only its new tokens instead of the whole cache.
+    """
+
+    def __init__(self, n_layers: int, capacity: int | None = None):
         self.k: list[Tensor | None] = [None] * n_layers
         self.v: list[Tensor | None] = [None] * n_layers
         self.valid: Tensor | None = None
+        self.capacity = capacity
+        self._k_buf: list[Tensor | None] = [None] * n_layers
+        self._v_buf: list[Tensor | None] = [None] * n_layers
 
     @property
     def length(self) -> int:
         return 0 if self.valid is None else self.valid.shape[1]
 
     def append(self, layer: int, k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
-        if self.k[layer] is not None:
-            k = torch.cat([self.k[layer], k], dim=2)
-            v = torch.cat([self.v[layer], v], dim=2)
-        self.k[layer], self.v[layer] = k, v
-        return k, v
+        if self.capacity is None:
+            if self.k[layer] is not None:
+                k = torch.cat([self.k[layer], k], dim=2)
+                v = torch.cat([self.v[layer], v], dim=2)
+            self.k[layer], self.v[layer] = k, v
+            return k, v
+        n = 0 if self.k[layer] is None else self.k[layer].shape[2]
+        if self._k_buf[layer] is None:
+            B, H, _, D = k.shape
+            self._k_buf[layer] = k.new_empty(B, H, self.capacity, D)
+            self._v_buf[layer] = v.new_empty(B, H, self.capacity, D)
+        if n + k.shape[2] > self.capacity:
+            raise SequenceTooLongError(f"the KV cache holds {self.capacity} tokens; {n} + {k.shape[2]} do not fit")
+        self._k_buf[layer][:, :, n: n + k.shape[2]] = k
+        self._v_buf[layer][:, :, n: n + v.shape[2]] = v
+        self.k[layer] = self._k_buf[layer][:, :, : n + k.shape[2]]
+        self.v[layer] = self._v_buf[layer][:, :, : n + v.shape[2]]
+        return self.k[layer], self.v[layer]
 
     def keep(self, index: Tensor) -> None:
         """Keep only the cached tokens at ``index`` (1-D, token axis) in every layer."""
         for i in range(len(self.k)):
             if self.k[i] is not None:
-                self.k[i] = self.k[i].index_select(2, index)
-                self.v[i] = self.v[i].index_select(2, index)
+                k, v = self.k[i].index_select(2, index), self.v[i].index_select(2, index)
+                if self.capacity is None:
+                    self.k[i], self.v[i] = k, v
+                else:
+                    self.k[i] = self.v[i] = None
+                    self.append(i, k, v)
         if self.valid is not None:
             self.valid = self.valid.index_select(1, index)
 
@@ -139,6 +164,8 @@ class Attention(nn.Module):
         q, k, v = qk[0], qk[1], qkv[2]
         if cache is not None:
             k, v = cache.append(layer, k, v)
+        if mask is not None and mask.dtype != q.dtype:  # e.g. bf16 under autocast
+            mask = mask.to(q.dtype)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
                                            dropout_p=self.dropout if self.training else 0.0)
         return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, T, C)))
@@ -197,8 +224,8 @@ class CausalDecoder(nn.Module):
             if m.bias is not None:
                 nn.init.zeros_(m.bias)
 
-    def new_cache(self) -> KVCache:
-        return KVCache(self.cfg.n_layers)
+    def new_cache(self, capacity: int | None = None) -> KVCache:
+        return KVCache(self.cfg.n_layers, capacity)
 
     def forward(self, x: Tensor, positions: Tensor | None = None, valid: Tensor | None = None,
                 cache: KVCache | None = None) -> Tensor:
@@ -256,7 +283,9 @@ class CausalDecoder(nn.Module):
         q_idx = torch.arange(past, past + T, device=device)[:, None]
         k_idx = torch.arange(past + T, device=device)[None, :]
         mask = ((k_idx <= q_idx)[None] & all_valid[:, None, :]) | (k_idx == q_idx)[None]
-        return mask.unsqueeze(1), False
+        # Additive form: PyTorch's CPU attention is faster with a float mask than with a boolean one.
+        bias = torch.zeros(mask.shape, device=device).masked_fill_(~mask, float("-inf"))
+        return bias.unsqueeze(1), False
 
 
 class RolloutContext:
@@ -292,7 +321,7 @@ class RolloutContext:
 
     def start(self, prefix: Tensor, prefix_valid: Tensor) -> None:
         """Encode the prompt tokens ``(B, P, D)`` (``prefix_valid (B, P)``) into a fresh cache."""
-        self.cache = self.decoder.new_cache()
+        self.cache = self.decoder.new_cache(capacity=prefix.shape[1] + self.max_query_tokens)
         self._prefix_len = prefix.shape[1]
         self._prefix_pos = prefix_valid.long().sum(1)  # next position after the prompt
         self.query = prefix.new_zeros(prefix.shape[0], 0, prefix.shape[2])  # kept query token embeddings

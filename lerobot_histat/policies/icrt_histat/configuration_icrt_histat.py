@@ -53,12 +53,12 @@ class ICRTHistatConfig(PreTrainedConfig):
         n_query_steps: query window N (steps) per training sample, and the longest query history a rollout
             keeps.
         chunk_size: actions predicted per query observation (ICRT: 16).
-        n_action_steps: actions taken from one predicted chunk before predicting again (chunk queue);
-            must be 1 with temporal ensembling.
-        temporal_ensemble_coeff: ``None`` = plain chunk queue. Otherwise the action executed at time t is
-            the weighted mean of all chunks' predictions for t with weights ``exp(-coeff * i)``, ``i = 0``
-            for the OLDEST prediction (ACT's convention). ICRT weights newer predictions more
-            (``exp(0.05 i)`` over its queue, oldest first), which is ``coeff = -0.05`` here: the default.
+        n_action_steps: steps between two chunk predictions (the network runs once per n_action_steps).
+        temporal_ensemble_coeff: ``None`` = plain chunk queue (the next action of the newest chunk).
+            Otherwise the action executed at time t is the weighted mean of all stored chunks' predictions
+            for t with weights ``exp(-coeff * i)``, ``i = 0`` for the OLDEST prediction (ACT's convention),
+            also with ``n_action_steps > 1``. ICRT weights newer predictions more (``exp(0.05 i)`` over its
+            queue, oldest first), which is ``coeff = -0.05`` here.
         d_model, n_layers, n_heads, dropout: decoder size (CPU-friendly default; paper scale is
             768 / 12 / 12).
         max_seq_len: longest token sequence (2 tokens per step); configs whose
@@ -114,6 +114,8 @@ class ICRTHistatConfig(PreTrainedConfig):
     max_seq_len: int = 256
 
     # Observation encoder.
+    # Gaussian noise (normalised units) added to state inputs in training; 0 = off.
+    state_noise_std: float = 0.0
     vision_backbone: str = "resnet18"
     pretrained_backbone_weights: str | None = None
     image_feature_dim: int = 128
@@ -166,11 +168,6 @@ class ICRTHistatConfig(PreTrainedConfig):
             _invalid(
                 f"--policy.n_action_steps={self.n_action_steps} exceeds --policy.chunk_size={self.chunk_size}; "
                 "a chunk cannot supply more actions than it predicts"
-            )
-        if self.temporal_ensemble_coeff is not None and self.n_action_steps > 1:
-            _invalid(
-                "temporal ensembling needs a prediction every step: set --policy.n_action_steps=1 or "
-                "--policy.temporal_ensemble_coeff=null"
             )
         if self.prompt_subsample not in ("uniform", "truncate"):
             _invalid(f"--policy.prompt_subsample must be 'uniform' or 'truncate', got {self.prompt_subsample!r}")

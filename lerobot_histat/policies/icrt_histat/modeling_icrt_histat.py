@@ -33,7 +33,6 @@ import torch
 from torch import Tensor, nn
 
 from lerobot.configs.types import FeatureType
-from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 from lerobot.policies.pretrained import PreTrainedPolicy
 
 from lerobot_histat.datasets.prompt_bank import PromptBankError
@@ -91,7 +90,13 @@ class ICRT(nn.Module):
 
     # -- tokens --------------------------------------------------------------------------------------
     def observation_tokens(self, obs: dict[str, Tensor], lead: int = 2) -> Tensor:
-        return self.obs_encoder({k: obs[k] for k in self.obs_encoder.keys}, lead=lead)
+        obs = {k: obs[k] for k in self.obs_encoder.keys}
+        if self.training and self.config.state_noise_std > 0:
+            # Robustness to the small state deviations a policy's own rollouts produce (noise in normalised
+            # units on proprioception / object state; cameras untouched).
+            for k in self.state_keys:
+                obs[k] = obs[k] + self.config.state_noise_std * torch.randn_like(obs[k])
+        return self.obs_encoder(obs, lead=lead)
 
     def action_tokens(self, actions: Tensor, n: int, timestamps: Tensor | None = None,
                       is_pad: Tensor | None = None, with_losses: bool = True
@@ -142,6 +147,40 @@ class ICRT(nn.Module):
     def chunks(self, h: Tensor) -> Tensor:
         """Decoder states ``(..., D)`` at observation tokens -> action chunks ``(..., chunk_size, A)``."""
         return self.head(h).unflatten(-1, (self.config.chunk_size, self.action_dim))
+
+
+class ChunkEnsembler:
+    """Temporal ensembling of overlapping action chunks (ACT, Zhao et al. 2023, Alg. 2), also when a new chunk
+    comes only every few steps.
+
+    The action executed at step t is the weighted mean of every stored chunk's prediction for t, with weights
+    ``exp(-coeff * k)``, ``k = 0`` for the oldest of those chunks: ``coeff < 0`` favours newer chunks (ICRT),
+    ``coeff = 0.01`` is ACT's default. With a chunk every step this is LeRobot's ``ACTTemporalEnsembler``
+    (tested); with a chunk every ``n_action_steps`` steps the steps in between cost no network call.
+    """
+
+    def __init__(self, coeff: float, chunk_size: int):
+        self.coeff, self.chunk_size = coeff, chunk_size
+        self.reset()
+
+    def reset(self) -> None:
+        self.step = 0
+        self.chunks: deque[tuple[int, Tensor]] = deque()  # (first step it predicts, chunk (B, C, A))
+
+    def add(self, chunk: Tensor) -> None:
+        """A chunk predicted now: actions for steps ``step .. step + chunk_size - 1``."""
+        self.chunks.append((self.step, chunk))
+        while self.chunks[0][0] + self.chunk_size <= self.step:
+            self.chunks.popleft()
+
+    def next_action(self) -> Tensor:
+        """The ensembled action of the current step (then the step advances)."""
+        preds = [c[:, self.step - s] for s, c in self.chunks if s + self.chunk_size > self.step]
+        if not preds:
+            raise RuntimeError("no stored chunk covers this step: n_action_steps must not exceed chunk_size")
+        w = torch.exp(-self.coeff * torch.arange(len(preds), dtype=preds[0].dtype, device=preds[0].device))
+        self.step += 1
+        return torch.einsum("k,kba->ba", w / w.sum(), torch.stack(preds))
 
 
 def split_prompt(batch: dict[str, Any]) -> dict[str, Tensor]:
@@ -325,8 +364,9 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         self._pending_actions: list[Tensor] = []
         self._action_history: Tensor | None = None  # last L-1 executed actions (chunk tokenizers)
         self._queue: deque = deque(maxlen=self.config.n_action_steps)
-        self._ensembler = (ACTTemporalEnsembler(self.config.temporal_ensemble_coeff, self.config.chunk_size)
+        self._ensembler = (ChunkEnsembler(self.config.temporal_ensemble_coeff, self.config.chunk_size)
                            if self.config.temporal_ensemble_coeff is not None else None)
+        self._steps = 0
         self._prompt_draws = np.random.default_rng(self.config.seed)
 
     @property
@@ -426,11 +466,12 @@ class ICRTHistatPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Any], **kwargs) -> Tensor:
-        """One normalised action ``(B, A)`` per call (temporal ensemble, or a queue of ``n_action_steps``).
+        """One normalised action ``(B, A)`` per call.
 
+        A new chunk is predicted every ``n_action_steps`` steps; the action is the temporal ensemble of the
+        chunks covering this step, or (``temporal_ensemble_coeff=None``) the next action of the newest chunk.
         Every observation and executed action enters the context, as in training; the decoder runs only when
-        a chunk is needed (every step with temporal ensembling; with a queue, on all steps since the last
-        chunk at once).
+        a chunk is needed, on all the steps since the last one at once.
         """
         if self.training:  # walking every module per step costs time; lerobot-eval is in eval mode already
             self.eval()
@@ -442,15 +483,15 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         elif self._context.batch_size != B:
             raise ValueError(f"batch size changed from {self._context.batch_size} to {B} mid-rollout; call reset()")
         self._pending_obs.append(obs)
-        if self._ensembler is None and self._queue:
-            action = self._queue.popleft()
-        else:
+        if self._steps % self.config.n_action_steps == 0:  # a new chunk every n_action_steps steps
             chunk = self.model.chunks(self._flush()[:, -1])
             if self._ensembler is not None:
-                action = self._ensembler.update(chunk)
+                self._ensembler.add(chunk)
             else:
+                self._queue.clear()
                 self._queue.extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))
-                action = self._queue.popleft()
+        action = self._ensembler.next_action() if self._ensembler is not None else self._queue.popleft()
+        self._steps += 1
         self._pending_actions.append(action)
         return action
 

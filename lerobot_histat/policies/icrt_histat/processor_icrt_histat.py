@@ -175,6 +175,11 @@ class ICRTContextStep(ProcessorStep):
             self._ep_len = self._episode_table(self._bank.episode_len)
         return self._bank
 
+    def use_dataset(self, repo_id: str, root: str | None) -> None:
+        """Draw training prompts (and timestamps) from another LeRobotDataset, e.g. to fine-tune a checkpoint on
+        new data or to compute a validation loss on held-out demonstrations."""
+        self.repo_id, self.root, self._bank = repo_id, None if root is None else str(root), None
+
     @staticmethod
     def _episode_table(values: dict[int, int]) -> Tensor:
         table = torch.full((max(values) + 1,), -1, dtype=torch.long)

@@ -1,0 +1,875 @@
+"""Policies side by side on the same recorded demonstrations, through LeRobot's real CLIs.
+
+Policies (``--policies``, any of):
+
+- ``icrt_histat``: ICRT with the HiST-AT tokenizer, prompted by a demonstration (the demo's settings,
+  read from ``configs/icrt_histat_cpu.args`` at run time: its ``--policy.*`` and ``--batch_size`` lines);
+- ``bc_transformer``: the same code and settings with ``--policy.use_prompt=false`` (no prompt);
+- ``act``: LeRobot's own ACT (cVAE encoder + KL term), ``--chunk_size``/``--n_action_steps`` chunking;
+- ``act_histat``: the same ACT with its cVAE encoder replaced by a tokenizer (``--tokenizer``).
+
+For each policy and each learning rate of ``--lrs`` (the same values for every policy, set through
+``--policy.optimizer_lr`` and each policy's own optimizer preset: ACT keeps LeRobot's AdamW preset with
+its separate ``optimizer_lr_backbone``, icrt_histat keeps its tokenizer's own ``tokenizer_lr`` group),
+this script
+
+1. runs ``lerobot-train`` with the same data, training seed and shared options (``--common_args``) for
+   every policy, for either ``--steps N`` each, or the same wall-clock budget ``--train_minutes M``:
+   a short calibration ``lerobot-train`` per policy (``--calibration_steps``, no checkpoint) measures
+   its seconds per step from LeRobot's log (``updt_s + data_s``, first log window skipped as warm-up),
+   and the policy then trains ``round(M * 60 / sec_per_step)`` steps;
+2. runs ``lerobot-eval`` on the last checkpoint: ``--eval_episodes`` episodes (default 50) on the seeds
+   ``start_seed, start_seed + 1, ...`` (default 100000), identical for every run; with
+   ``--select_episodes K`` also on K episodes from ``--select_start_seed`` (a disjoint seed set) on
+   which each policy's learning rate is chosen;
+3. records success counts, 95% Wilson intervals, the exact commands, wall-clock of training and
+   evaluation, and the training compute (``updt_s + data_s``) each run's own log reports.
+
+It writes ``--results`` (default ``results/policy_compare.json``) and a markdown table next to it
+(``.md``), with the machine (``_machine.py``), load averages and git revision. Finished calibrations,
+trainings and evaluations are kept in ``--work_dir`` and reused when the script is rerun with the same
+commands (``--fresh`` redoes them), so ``--select_episodes`` can be added later without retraining.
+
+Choosing each policy's best lr on the evaluation seeds themselves (``--select_episodes 0``, the default)
+is optimistic for every policy alike; ``--select_episodes 20`` chooses on other seeds and reports the
+chosen lr's result on the main seeds.
+
+``--parallel P`` runs up to P train/eval jobs at once, each with ``OMP_NUM_THREADS=--threads`` (default:
+cores / P when P > 1). On a 2-core machine ``--parallel 2 --threads 1`` is the efficient setting.
+Calibrations run P at a time as well, so that each is timed on a machine shared as the real runs share
+it (a last round with fewer than P is padded with a companion calibration whose timing is dropped).
+Other load on the machine changes the seconds per step: the calibration records the load average, and
+each run's own ``train_compute_s`` shows how equal the budgets came out.
+
+    # the issue "HiST-AT vs ACT vs BC-Transformer, same wall-clock, fair lr sweep" on the demo's data
+    python benchmarks/policy_compare.py --root outputs/demo/data/PickCube-v1 \\
+        --repo_id local/demo_PickCube_v1 --policies icrt_histat,bc_transformer,act --train_minutes 30 \\
+        --lrs 3e-5,1e-4,3e-4 --select_episodes 20 --parallel 2 --threads 1
+    # ACT vs ACT + HiST-AT, same steps and chunking (the former benchmarks/act_compare.py)
+    python benchmarks/policy_compare.py ... --policies act,act_histat --steps 3000 \\
+        --results results/act_compare.json
+    python benchmarks/policy_compare.py ... --dry-run                # print the commands only
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import platform
+import re
+import shlex
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from _machine import cpu_model  # benchmarks/_machine.py (the script's own folder is on sys.path)
+
+logger = logging.getLogger("policy_compare")
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent  # the venv's console scripts sit next to its interpreter
+ICRT_ARGS_FILE = REPO / "configs" / "icrt_histat_cpu.args"
+POLICIES = ("icrt_histat", "bc_transformer", "act", "act_histat")
+POLICY_TYPE = {"icrt_histat": "icrt_histat", "bc_transformer": "icrt_histat", "act": "act",
+               "act_histat": "act_histat"}
+ICRT_FAMILY = ("icrt_histat", "bc_transformer")
+ACT_FAMILY = ("act", "act_histat")
+DEFAULT_TASK = {"maniskill": "PickCube-v1", "robosuite": "Lift"}
+# Options the script sets itself; extra option strings may not change them (the value is its own flag).
+RESERVED_TRAIN = {
+    "--policy.type": "--policies", "--policy.optimizer_lr": "--lrs", "--steps": "--steps/--train_minutes",
+    "--save_freq": "--steps", "--log_freq": "--steps", "--save_checkpoint": "(calibration only)",
+    "--output_dir": "--work_dir", "--job_name": "--work_dir", "--dataset.repo_id": "--repo_id",
+    "--dataset.root": "--root", "--seed": "--seed", "--policy.device": "--device",
+    "--num_workers": "--num_workers", "--env_eval_freq": "(always 0: lerobot-eval evaluates)",
+    "--env.type": "--env_type", "--env.task": "--env_task", "--env.robot": "--env_robot",
+    "--env.obs_type": "--obs_type", "--policy.push_to_hub": "(always false)",
+}
+RESERVED_EVAL = {
+    "--policy.path": "(the run's checkpoint)", "--policy.device": "--device", "--seed": "--start_seed",
+    "--eval.n_episodes": "--eval_episodes", "--eval.batch_size": "--eval_batch_size",
+    "--output_dir": "--work_dir", "--env.type": "--env_type", "--env.task": "--env_task",
+    "--env.robot": "--env_robot", "--env.obs_type": "--obs_type",
+}
+# The icrt args file's options that the script owns (every run sets them itself).
+FILE_SKIP = ("--policy.type", "--policy.device", "--policy.push_to_hub", "--policy.optimizer_lr")
+CALIBRATED = "<calibrated>"  # --steps placeholder in --dry-run before a calibration has run
+
+# lerobot-train's log line: "step:40 smpl:640 ep:3 epch:0.31 loss:0.512 ... updt_s:0.081 data_s:0.002 ..."
+# (each value is the mean over the log window; step is format_big_number'd: 1K, 2M, ...).
+LOG_RE = re.compile(r"step:(\d+(?:\.\d+)?)([KMBTQ]?) smpl:\S+ .*?updt_s:([\d.]+) data_s:([\d.]+)")
+_SCALE = {"": 1, "K": 10**3, "M": 10**6, "B": 10**9, "T": 10**12, "Q": 10**15}
+
+
+@dataclass
+class Run:
+    policy: str
+    lr: float
+    steps: int | str
+    train_cmd: list[str]
+    eval_cmd: list[str]
+    select_cmd: list[str] | None = None
+    train_s: float | None = None
+    trained_utc: str | None = None
+    train_sec_per_step: float | None = None  # updt_s + data_s of the run's own log (warm-up window skipped)
+    train_compute_s: float | None = None  # train_sec_per_step * steps: what the wall-clock budget equalises
+    load_at_train_start: float | None = None
+    eval_s: float | None = None
+    successes: int | None = None
+    n_episodes: int | None = None
+    seeds: list[int] = field(default_factory=list)
+    wilson_95: tuple[float, float] | None = None
+    select_s: float | None = None
+    select_successes: int | None = None
+    select_n_episodes: int | None = None
+    select_seeds: list[int] = field(default_factory=list)
+    select_wilson_95: tuple[float, float] | None = None
+    error: str | None = None
+
+    @property
+    def name(self) -> str:
+        return f"{self.policy}_lr{self.lr:g}"
+
+
+@dataclass
+class Calibration:
+    policy: str
+    cmd: list[str]
+    calibration_steps: int
+    log_freq: int
+    windows: list[dict] = field(default_factory=list)  # {"step", "updt_s", "data_s"} per log window
+    updt_s: float | None = None
+    data_s: float | None = None
+    sec_per_step: float | None = None
+    wall_s: float | None = None
+    load_before: list[float] = field(default_factory=list)
+    load_after: list[float] = field(default_factory=list)
+    steps: int | None = None  # round(train_minutes * 60 / sec_per_step)
+    train_minutes: float | None = None
+
+
+# --- arithmetic --------------------------------------------------------------------------------------
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate (sound for small n and rates near 0 or 1)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def parse_train_log(text: str) -> list[dict]:
+    """LeRobot's training log windows, in order: ``{"step", "updt_s", "data_s"}`` (window means)."""
+    windows = []
+    for line in re.split(r"[\r\n]", text):  # tqdm's progress bar shares the log, separated by \r
+        m = LOG_RE.search(line)
+        if m:
+            windows.append({"step": round(float(m.group(1)) * _SCALE[m.group(2)]),
+                            "updt_s": float(m.group(3)), "data_s": float(m.group(4))})
+    return windows
+
+
+def sec_per_step(windows: list[dict]) -> tuple[float, float, float]:
+    """(updt_s, data_s, their sum) averaged over the log windows after the first (start-up: workers
+    spawning, first batches, lazy initialisation). Windows are equal-sized (one per ``log_freq`` steps)."""
+    if len(windows) < 2:
+        raise ValueError(f"the training log has {len(windows)} log window(s) with updt_s/data_s; two or more "
+                         "are needed (the first is skipped as warm-up): raise --calibration_steps")
+    later = windows[1:]
+    updt = sum(w["updt_s"] for w in later) / len(later)
+    data = sum(w["data_s"] for w in later) / len(later)
+    return updt, data, updt + data
+
+
+def budget_steps(train_minutes: float, seconds_per_step: float) -> int:
+    """Training steps that fill ``train_minutes`` of training compute at ``seconds_per_step``."""
+    if seconds_per_step <= 0:
+        raise ValueError(f"seconds per step must be > 0, got {seconds_per_step}")
+    return max(1, round(train_minutes * 60 / seconds_per_step))
+
+
+# --- options -----------------------------------------------------------------------------------------
+def parse_options(text: str, what: str, reserved: dict[str, str] | None = None) -> list[tuple[str, str]]:
+    """``--key=value`` tokens of an option string as (key, value) pairs; a clear error otherwise."""
+    pairs = []
+    for tok in shlex.split(text, comments=True):
+        if not tok.startswith("--") or "=" not in tok:
+            raise ValueError(f"{what}: {tok!r} is not a --key=value option; write each option with '=' "
+                             "(e.g. --policy.dim_model=256)")
+        key, value = tok.split("=", 1)
+        if reserved and key in reserved:
+            raise ValueError(f"{what}: {key} is set by the script for every run; use {reserved[key]} instead")
+        pairs.append((key, value))
+    return pairs
+
+
+def merge(*groups: list[tuple[str, str]]) -> list[str]:
+    """One ``--key=value`` per key; a later group's value wins but the key keeps its first position."""
+    merged: dict[str, str] = {}
+    for group in groups:
+        for key, value in group:
+            merged[key] = value
+    return [f"{k}={v}" for k, v in merged.items()]
+
+
+def read_icrt_args(path: Path) -> tuple[list[tuple[str, str]], int | None]:
+    """The demo's ``--policy.*`` options and ``--batch_size`` from an ``.args`` file (read at run time:
+    the file is the single place the demo's settings live). Options the script owns are left out."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: pass --icrt_args_file with the icrt_histat options "
+                                "(one --key=value a line, as configs/icrt_histat_cpu.args)")
+    opts, batch = [], None
+    for key, value in parse_options(path.read_text(), str(path)):
+        if key == "--batch_size":
+            batch = int(value)
+        elif key.startswith("--policy.") and key not in FILE_SKIP:
+            opts.append((key, value))
+    return opts, batch
+
+
+def policy_defaults(args: argparse.Namespace, policy: str) -> list[tuple[str, str]]:
+    """Each policy's own options before the shared and per-policy extras."""
+    if policy in ICRT_FAMILY:
+        opts = [(k, args.tokenizer if k == "--policy.tokenizer.type" else v)
+                for k, v in args.icrt_file_options]
+        if "--policy.tokenizer.type" not in dict(opts):
+            opts.append(("--policy.tokenizer.type", args.tokenizer))
+        if policy == "bc_transformer":
+            opts.append(("--policy.use_prompt", "false"))
+        return opts
+    opts = [("--policy.chunk_size", str(args.chunk_size)),
+            ("--policy.n_action_steps", str(args.n_action_steps))]
+    if policy == "act_histat":
+        opts.append(("--policy.tokenizer.type", args.tokenizer))
+    return opts
+
+
+def env_options(args: argparse.Namespace) -> list[tuple[str, str]]:
+    opts = [("--env.type", args.env_type), ("--env.task", args.env_task), ("--env.obs_type", args.obs_type)]
+    if args.env_robot:
+        opts.append(("--env.robot", args.env_robot))
+    return opts + args.env_options
+
+
+def train_cmd(args: argparse.Namespace, policy: str, lr: float, out: Path, steps: int | str,
+              calibration: bool = False) -> list[str]:
+    if isinstance(steps, int):
+        log_freq = max(1, steps // 4) if calibration else max(1, min(100, steps // 10))
+    else:  # dry-run placeholder
+        log_freq = "<steps/10, at most 100>"
+    head = [("--policy.type", POLICY_TYPE[policy]), ("--dataset.repo_id", args.repo_id),
+            ("--dataset.root", str(args.root))]
+    own = [("--batch_size", str(args.batch_size))]
+    fixed = [("--policy.optimizer_lr", f"{lr:g}"), ("--policy.device", args.device),
+             ("--policy.push_to_hub", "false"), ("--wandb.enable", "false"), ("--steps", str(steps)),
+             ("--save_freq", str(steps)), ("--log_freq", str(log_freq)),
+             ("--num_workers", str(args.num_workers)),
+             ("--seed", str(args.seed)), ("--env_eval_freq", "0"),
+             ("--output_dir", str(out)), ("--job_name", out.parent.name if out.name == "train" else out.name)]
+    if calibration:
+        fixed.append(("--save_checkpoint", "false"))  # calibrations leave no checkpoint behind
+    return [str(BIN / "lerobot-train"),
+            *merge(head, policy_defaults(args, policy), own, args.common_options, args.policy_options[policy],
+                   fixed, env_options(args))]
+
+
+def eval_cmd(args: argparse.Namespace, ckpt: Path, out: Path, n_episodes: int, start_seed: int) -> list[str]:
+    return [str(BIN / "lerobot-eval"),
+            *merge([("--policy.path", str(ckpt)), ("--policy.device", args.device)], env_options(args),
+                   [("--eval.n_episodes", str(n_episodes)),
+                    ("--eval.batch_size", str(min(args.eval_batch_size, n_episodes))),
+                    ("--seed", str(start_seed)), ("--output_dir", str(out))], args.eval_options)]
+
+
+def calibration_log_freq(calibration_steps: int) -> int:
+    return max(1, calibration_steps // 4)
+
+
+# --- CLI ---------------------------------------------------------------------------------------------
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="policy_compare.py", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", required=True, help="LeRobotDataset root (e.g. outputs/demo/data/PickCube-v1)")
+    p.add_argument("--repo_id", required=True, help="its repo id (e.g. local/demo_PickCube_v1)")
+    p.add_argument("--policies", default="icrt_histat,bc_transformer,act",
+                   help=f"comma list out of: {', '.join(POLICIES)} (bc_transformer = icrt_histat with "
+                        "--policy.use_prompt=false)")
+    p.add_argument("--tokenizer", default="histat",
+                   help="--policy.tokenizer.type of icrt_histat, bc_transformer and act_histat")
+    budget = p.add_mutually_exclusive_group()
+    budget.add_argument("--steps", type=int, default=None, help="training steps, the same for every policy "
+                        "(default 3000 unless --train_minutes)")
+    budget.add_argument("--train_minutes", type=float, default=None,
+                        help="the same training wall-clock for every policy: steps = round(minutes * 60 / "
+                             "calibrated seconds per step), per policy")
+    p.add_argument("--calibration_steps", type=int, default=40,
+                   help="steps of the calibration run per policy with --train_minutes (4 log windows, the "
+                        "first skipped as warm-up)")
+    p.add_argument("--batch_size", type=int, default=None,
+                   help="batch for every policy (default: --batch_size of --icrt_args_file, else 16); one "
+                        "policy's own via --<policy>_args='--batch_size=...'")
+    p.add_argument("--chunk_size", type=int, default=30,
+                   help="act/act_histat: ACT's chunk_size = the paper's S (30 on ManiSkill)")
+    p.add_argument("--n_action_steps", type=int, default=10,
+                   help="act/act_histat: actions executed per predicted chunk (our PickCube demos are ~30 "
+                        "frames, so the whole 30-step chunk would run an episode open loop)")
+    p.add_argument("--icrt_args_file", default=str(ICRT_ARGS_FILE),
+                   help="icrt_histat/bc_transformer take its --policy.* and --batch_size lines")
+    p.add_argument("--lrs", default="1e-4",
+                   help="comma list of --policy.optimizer_lr values, each run for every policy")
+    p.add_argument("--seed", type=int, default=1000, help="training seed (same for every run)")
+    p.add_argument("--eval_episodes", type=int, default=50)
+    p.add_argument("--start_seed", type=int, default=100000,
+                   help="first evaluation seed (then +1 per episode)")
+    p.add_argument("--select_episodes", type=int, default=0,
+                   help="K > 0: choose each policy's lr on K episodes of other seeds (--select_start_seed), "
+                        "report its result on the main seeds; 0: best on the main seeds (optimistic)")
+    p.add_argument("--select_start_seed", type=int, default=200000, help="first lr-selection seed")
+    p.add_argument("--eval_batch_size", type=int, default=10, help="parallel envs in lerobot-eval")
+    p.add_argument("--env_type", default="maniskill", choices=sorted(DEFAULT_TASK))
+    p.add_argument("--env_task", default=None, help="default: PickCube-v1 (maniskill), Lift (robosuite)")
+    p.add_argument("--env_robot", default=None, help="robosuite's --env.robot (Panda, UR5e)")
+    p.add_argument("--obs_type", default="state")
+    p.add_argument("--env_args", default="", help="more --env.* options for lerobot-train and lerobot-eval")
+    p.add_argument("--eval_args", default="", help="more lerobot-eval options")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--num_workers", type=int, default=2)
+    p.add_argument("--parallel", type=int, default=1, help="train/eval jobs at once")
+    p.add_argument("--threads", type=int, default=None,
+                   help="OMP_NUM_THREADS of every job (default: cores / --parallel when --parallel > 1, else "
+                        "unset); 1 is much faster when other jobs share a 2-core machine")
+    p.add_argument("--common_args", default="", help="extra lerobot-train options for EVERY policy, with '=' "
+                   "(e.g. --common_args='--policy.optimizer_weight_decay=1e-4')")
+    for policy in POLICIES:
+        # --histat_args: act_compare.py's name for act_histat's options
+        names = [f"--{policy}_args"] + (["--histat_args"] if policy == "act_histat" else [])
+        p.add_argument(*names, dest=f"{policy}_args", default="",
+                       help=f"extra lerobot-train options for {policy} only (after --common_args)")
+    p.add_argument("--work_dir", default="outputs/policy_compare", help="train/eval outputs of every run")
+    p.add_argument("--results", default=str(REPO / "results" / "policy_compare.json"),
+                   help="JSON result file; the markdown table goes next to it (.md)")
+    p.add_argument("--fresh", action="store_true",
+                   help="recalibrate, retrain and re-evaluate even where finished runs with the same "
+                        "commands exist")
+    p.add_argument("--dry-run", action="store_true", help="print the commands and exit")
+    args = p.parse_args(argv)
+
+    args.policies = [x.strip() for x in args.policies.split(",") if x.strip()]
+    bad = sorted(set(args.policies) - set(POLICIES))
+    if bad or not args.policies or len(set(args.policies)) != len(args.policies):
+        p.error(f"--policies must be a comma list of distinct names out of {POLICIES}, got {args.policies}")
+    try:
+        args.lrs = [float(x) for x in args.lrs.split(",") if x.strip()]
+    except ValueError:
+        p.error(f"--lrs must be a comma list of numbers, got {args.lrs!r}")
+    if not args.lrs or min(args.lrs) <= 0 or len({f"{x:g}" for x in args.lrs}) != len(args.lrs):
+        p.error(f"--lrs needs distinct positive learning rates, got {args.lrs}")
+    if args.steps is None and args.train_minutes is None:
+        args.steps = 3000
+    if args.train_minutes is not None and args.train_minutes <= 0:
+        p.error(f"--train_minutes must be > 0, got {args.train_minutes}")
+    if args.train_minutes is not None and args.calibration_steps < 8:
+        p.error("--calibration_steps must be >= 8 (4 log windows, the first skipped), got "
+                f"{args.calibration_steps}")
+    for name in ("steps", "eval_episodes", "eval_batch_size", "parallel"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if not 1 <= args.n_action_steps <= args.chunk_size:
+        p.error(f"--n_action_steps must be in [1, chunk_size={args.chunk_size}], got {args.n_action_steps}")
+    if args.select_episodes < 0:
+        p.error(f"--select_episodes must be >= 0, got {args.select_episodes}")
+    main_seeds = range(args.start_seed, args.start_seed + args.eval_episodes)
+    select_seeds = range(args.select_start_seed, args.select_start_seed + args.select_episodes)
+    if args.select_episodes and set(main_seeds) & set(select_seeds):
+        p.error(f"the lr-selection seeds {select_seeds.start}..{select_seeds.stop - 1} overlap the "
+                f"evaluation seeds {main_seeds.start}..{main_seeds.stop - 1}: move --select_start_seed")
+    args.env_task = args.env_task or DEFAULT_TASK[args.env_type]
+    if args.env_robot and args.env_type != "robosuite":
+        p.error(f"--env_robot is robosuite's --env.robot; the {args.env_type} tasks here have the Panda only")
+    if args.threads is None and args.parallel > 1:
+        args.threads = max(1, (os.cpu_count() or 1) // args.parallel)
+
+    try:
+        args.common_options = parse_options(args.common_args, "--common_args", RESERVED_TRAIN)
+        args.policy_options = {
+            pol: parse_options(getattr(args, f"{pol}_args"), f"--{pol}_args", RESERVED_TRAIN)
+            for pol in POLICIES}
+        reserved_env = {k: v for k, v in RESERVED_TRAIN.items() if k.startswith("--env.")}
+        args.env_options = parse_options(args.env_args, "--env_args", reserved_env)
+        if any(not k.startswith("--env.") for k, _ in args.env_options):
+            raise ValueError(f"--env_args takes --env.* options only, got {args.env_args!r}; put others into "
+                             "--common_args (lerobot-train) or --eval_args (lerobot-eval)")
+        args.eval_options = parse_options(args.eval_args, "--eval_args", RESERVED_EVAL)
+        args.icrt_file_options, file_batch = read_icrt_args(Path(args.icrt_args_file))
+    except (ValueError, FileNotFoundError) as e:
+        p.error(str(e))
+    args.batch_size = args.batch_size or file_batch or 16
+    if args.batch_size < 1:
+        p.error(f"--batch_size must be >= 1, got {args.batch_size}")
+
+    args.root = Path(args.root)
+    if not (args.root / "meta" / "info.json").is_file():
+        robot = f" --env.robot={args.env_robot}" if args.env_robot else ""
+        p.error(f"--root {args.root} is not a LeRobotDataset (no meta/info.json); record one with "
+                f"lerobot-histat-record --env.type={args.env_type} --env.task={args.env_task}{robot} "
+                f"--env.obs_type={args.obs_type} --num_episodes=60 --root={args.root} "
+                f"--repo_id={args.repo_id}")
+    return args
+
+
+# --- running -----------------------------------------------------------------------------------------
+def _env(threads: int | None = None) -> dict[str, str]:
+    env = dict(os.environ)
+    env.update(HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1", WANDB_MODE="disabled",
+               TOKENIZERS_PARALLELISM="false")
+    if threads:
+        env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = str(threads)
+    env.setdefault("MUJOCO_GL", "egl")
+    env.setdefault("PYOPENGL_PLATFORM", "egl")
+    return env
+
+
+def run_logged(cmd: list[str], log: Path, threads: int | None = None) -> float:
+    """Run ``cmd`` with its output in ``log``; wall seconds, or an error with the log's tail."""
+    t0 = time.perf_counter()
+    with open(log, "w") as f:
+        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=_env(threads),
+                            check=False).returncode
+    wall = time.perf_counter() - t0
+    if rc != 0:
+        tail = log.read_text(errors="replace")[-4000:]
+        raise RuntimeError(f"command failed (rc={rc}, log {log}):\n{shlex.join(cmd)}\n"
+                           f"--- log tail ---\n{tail}")
+    return wall
+
+
+def _rm(path: Path) -> None:
+    if path.exists():
+        subprocess.run(["rm", "-rf", str(path)], check=True)
+
+
+def _utc() -> str:
+    return time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+
+
+def read_eval(eval_dir: Path) -> tuple[int, int]:
+    """(successes, episodes) from lerobot-eval's eval_info.json."""
+    path = eval_dir / "eval_info.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"lerobot-eval wrote no {path}")
+    info = json.loads(path.read_text())
+    successes = [bool(s) for task in info.get("per_task", []) for s in task["metrics"]["successes"]]
+    if not successes:  # other layouts: only the aggregate
+        overall = info.get("overall", info.get("aggregated", {}))
+        n = int(overall["n_episodes"])
+        return round(overall["pc_success"] * n / 100), n
+    return sum(successes), len(successes)
+
+
+def _load_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text()) if path.is_file() else None
+    except json.JSONDecodeError:
+        return None
+
+
+def cached_calibration(cal: Calibration, cal_dir: Path, args: argparse.Namespace) -> dict | None:
+    """A finished calibration with the same command (its calibration.json), unless --fresh."""
+    old = None if args.fresh else _load_json(cal_dir / "calibration.json")
+    return old if old and old.get("cmd") == cal.cmd and old.get("sec_per_step") else None
+
+
+def calibrate(cal: Calibration, cal_dir: Path, args: argparse.Namespace, reuse: bool = True) -> Calibration:
+    """Time ``calibration_steps`` of one policy's training, or reuse a calibration with the same command."""
+    old = cached_calibration(cal, cal_dir, args) if reuse else None
+    if old:
+        logger.info("%s: reusing %s (%.3f s/step)", cal_dir.name, cal_dir, old["sec_per_step"])
+        old.pop("steps", None)
+        old.pop("train_minutes", None)
+        return Calibration(**{k: v for k, v in old.items() if k in Calibration.__dataclass_fields__})
+    cal_dir.mkdir(parents=True, exist_ok=True)
+    out = cal_dir / "train"
+    _rm(out)
+    logger.info("%s: %d steps\n  %s", cal_dir.name, cal.calibration_steps, shlex.join(cal.cmd))
+    cal.load_before = list(os.getloadavg())
+    cal.wall_s = run_logged(cal.cmd, cal_dir / "train.log", args.threads)
+    cal.load_after = list(os.getloadavg())
+    _rm(out)  # --save_checkpoint=false leaves only the config and logs; keep nothing but train.log
+    cal.windows = parse_train_log((cal_dir / "train.log").read_text(errors="replace"))
+    try:
+        cal.updt_s, cal.data_s, cal.sec_per_step = sec_per_step(cal.windows)
+    except ValueError as e:
+        raise RuntimeError(f"{cal_dir.name} ({cal_dir / 'train.log'}): {e}") from None
+    (cal_dir / "calibration.json").write_text(json.dumps(asdict(cal), indent=2))
+    logger.info("%s: %.3f s/step (updt_s %.3f + data_s %.3f) over %d windows after warm-up; "
+                "%.0f s wall", cal_dir.name, cal.sec_per_step, cal.updt_s, cal.data_s, len(cal.windows) - 1,
+                cal.wall_s)
+    return cal
+
+
+def _evaluate(run: Run, which: str, cmd: list[str], run_dir: Path, args: argparse.Namespace,
+              start_seed: int) -> None:
+    out = run_dir / which
+    _rm(out)
+    logger.info("%s: evaluating (%s)\n  %s", run.name, which, shlex.join(cmd))
+    wall = run_logged(cmd, run_dir / f"{which}.log", args.threads)
+    k, n = read_eval(out)
+    # lerobot-eval seeds episode i of the run with --seed + i (batches of envs take consecutive seeds).
+    seeds, interval = [start_seed + i for i in range(n)], wilson(k, n)
+    if which == "eval":
+        run.eval_s, run.successes, run.n_episodes, run.seeds, run.wilson_95 = wall, k, n, seeds, interval
+    else:
+        run.select_s, run.select_successes, run.select_n_episodes = wall, k, n
+        run.select_seeds, run.select_wilson_95 = seeds, interval
+    logger.info("%s: %s %d/%d successes (%.0f s)", run.name, which, k, n, wall)
+
+
+def execute(run: Run, run_dir: Path, args: argparse.Namespace) -> Run:
+    """Train + evaluate one run; each stage is reused when a finished one with the same command exists."""
+    record = run_dir / "run.json"
+    old = None if args.fresh else _load_json(record)
+    ckpt = run_dir / "train" / "checkpoints" / "last" / "pretrained_model"
+    trained = bool(old and old.get("train_cmd") == run.train_cmd and old.get("trained_utc") and ckpt.is_dir())
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if trained:
+        logger.info("%s: reusing the training in %s", run.name, run_dir / "train")
+        for key in ("train_s", "trained_utc", "train_sec_per_step", "train_compute_s", "load_at_train_start"):
+            setattr(run, key, old.get(key))
+    else:
+        # lerobot-train refuses an existing output_dir without --resume; old evaluations are stale
+        for sub in ("train", "eval", "select"):
+            _rm(run_dir / sub)
+        logger.info("%s: training %s steps\n  %s", run.name, run.steps, shlex.join(run.train_cmd))
+        run.load_at_train_start = os.getloadavg()[0]
+        run.train_s = run_logged(run.train_cmd, run_dir / "train.log", args.threads)
+        run.trained_utc = _utc()
+        windows = parse_train_log((run_dir / "train.log").read_text(errors="replace"))
+        if len(windows) >= 2:  # the run's own compute: checks that the budget came out equal
+            run.train_sec_per_step = sec_per_step(windows)[2]
+            run.train_compute_s = run.train_sec_per_step * int(run.steps)
+        record.write_text(json.dumps(asdict(run), indent=2))  # a failed evaluation keeps the training
+        logger.info("%s: trained in %.0f s", run.name, run.train_s)
+    same_train = trained  # a new training invalidates both evaluations
+
+    if same_train and old.get("eval_cmd") == run.eval_cmd and old.get("successes") is not None:
+        for key in ("eval_s", "successes", "n_episodes", "seeds", "wilson_95"):
+            setattr(run, key, old[key])
+        run.wilson_95 = tuple(run.wilson_95)
+    else:
+        _evaluate(run, "eval", run.eval_cmd, run_dir, args, args.start_seed)
+        record.write_text(json.dumps(asdict(run), indent=2))
+    if run.select_cmd:
+        if same_train and old.get("select_cmd") == run.select_cmd and old.get("select_successes") is not None:
+            for key in ("select_s", "select_successes", "select_n_episodes", "select_seeds",
+                        "select_wilson_95"):
+                setattr(run, key, old[key])
+            run.select_wilson_95 = tuple(run.select_wilson_95)
+        else:
+            _evaluate(run, "select", run.select_cmd, run_dir, args, args.select_start_seed)
+    record.write_text(json.dumps(asdict(run), indent=2))
+    return run
+
+
+def machine() -> dict:
+    try:
+        import torch
+
+        torch_version = torch.__version__
+        gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    except Exception:  # noqa: BLE001
+        torch_version, gpu = None, None
+    try:
+        git = subprocess.run(["git", "-C", str(REPO), "describe", "--always", "--dirty"], capture_output=True,
+                             text=True, timeout=10, check=False).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        git = "unknown"
+    from importlib import metadata
+
+    return {
+        "cpu": cpu_model(platform.processor() or "unknown"), "cores": os.cpu_count(), "gpu": gpu,
+        "load_average_1_5_15min": list(os.getloadavg()), "platform": platform.platform(),
+        "python": platform.python_version(), "torch": torch_version, "lerobot": metadata.version("lerobot"),
+        "git": git,
+    }
+
+
+# --- report ------------------------------------------------------------------------------------------
+LABELS = {"icrt_histat": "icrt_histat (prompted)", "bc_transformer": "BC-Transformer (no prompt)",
+          "act": "act (cVAE)", "act_histat": "act_histat"}
+
+
+def label(policy: str, tokenizer: str) -> str:
+    return LABELS[policy] + (f" + {tokenizer}" if policy != "act" else "")
+
+
+def choose(runs: list[dict], select: bool) -> dict[str, dict]:
+    """Per policy, the run whose lr wins (selection seeds if ``select``, else the main seeds; ties go to
+    the first lr of ``--lrs``)."""
+    key = "select_successes" if select else "successes"
+    best = {}
+    for r in runs:
+        if r.get(key) is None:
+            continue
+        if r["policy"] not in best or r[key] > best[r["policy"]][key]:
+            best[r["policy"]] = r
+    return best
+
+
+def _pct(k: int | None, n: int | None, interval) -> str:
+    if k is None or not n:
+        return "- | - | -"
+    lo, hi = interval
+    return f"{k}/{n} | {100 * k / n:.0f}% | {100 * lo:.0f}-{100 * hi:.0f}%"
+
+
+def markdown(result: dict) -> str:
+    s = result["settings"]
+    m = result["machine"]
+    select = bool(s["select_episodes"])
+    load = ", ".join(f"{x:.1f}" for x in m["load_average_1_5_15min"])
+    last_seed = s["start_seed"] + s["eval_episodes"] - 1
+    if s.get("train_minutes"):
+        budget = (f"the same training budget of {s['train_minutes']:g} min each (updt_s + data_s; steps from "
+                  f"a {s['calibration_steps']}-step calibration per policy)")
+    else:
+        budget = f"{s['steps']} steps each"
+    robot = f", robot {s['env_robot']}" if s.get("env_robot") else ""
+    lines = [
+        "# Policy comparison (`benchmarks/policy_compare.py`)",
+        "",
+        (f"Dataset `{s['repo_id']}` ({s['root']}); {s['env_type']} `{s['env_task']}`{robot} ({s['obs_type']} "
+         f"observations). Training: {budget}, batch {s['batch_size']}, training seed {s['seed']}, "
+         f"learning rates {', '.join(f'{x:g}' for x in s['lrs'])} for every policy, {s['parallel']} "
+         f"job(s) at once with OMP_NUM_THREADS {s['threads'] or 'unset'}. Evaluation: "
+         f"{s['eval_episodes']} episodes on seeds {s['start_seed']}..{last_seed} (the same for every run)."),
+        "",
+        (f"Machine: {m['cpu']}, {m['cores']} cores, GPU {m['gpu'] or 'none'}, device `{s['device']}`; load "
+         f"average {load} at the end; torch {m['torch']}, lerobot {m['lerobot']}, git {m['git']}; finished "
+         f"{result['finished_utc']}."),
+        "",
+        "Per-policy options (before `--common_args` and `--<policy>_args`):",
+        "",
+    ]
+    for policy, opts in s["policy_defaults"].items():
+        lines.append(f"- {label(policy, s['tokenizer'])}: `{' '.join(opts)}`")
+    if s["common_args"]:
+        lines.append(f"- every policy: `{s['common_args']}`")
+    lines.append("")
+
+    best = choose(result["runs"], select)
+    if select:
+        sel_last = s["select_start_seed"] + s["select_episodes"] - 1
+        how = (f"each policy's lr chosen on {s['select_episodes']} other episodes (seeds "
+               f"{s['select_start_seed']}..{sel_last}), its result shown on the evaluation seeds")
+    else:
+        how = ("each policy's best lr on the evaluation seeds themselves: optimistic, for every policy alike "
+               "(`--select_episodes K` chooses on other seeds)")
+    lines += [f"## Result ({how})", "", "| policy | lr | steps | success | rate | 95% Wilson |",
+              "|---|---|---|---|---|---|"]
+    for policy in s["policies"]:
+        r = best.get(policy)
+        if r is None:
+            lines.append(f"| {label(policy, s['tokenizer'])} | - | - | no finished run | - | - |")
+            continue
+        lines.append(f"| {label(policy, s['tokenizer'])} | {r['lr']:g} | {r['steps']} | "
+                     f"{_pct(r['successes'], r['n_episodes'], r['wilson_95'])} |")
+
+    lines += ["", "## Every run", "",
+              "| policy | lr | steps | train compute | success | rate | 95% Wilson | "
+              + ("lr-selection success | " if select else "") + "train wall | eval wall |",
+              "|---|---|---|---|---|---|---|" + ("---|" if select else "") + "---|---|"]
+    for r in result["runs"]:
+        mark = " (chosen)" if len(s["lrs"]) > 1 and best.get(r["policy"], {}).get("name") == r["name"] else ""
+        compute = f"{r['train_compute_s'] / 60:.1f} min" if r.get("train_compute_s") else "-"
+        sel = (f"{r['select_successes']}/{r['select_n_episodes']} | " if r.get("select_successes") is not None
+               else "- | ") if select else ""
+        walls = " | ".join(f"{r[k] / 60:.1f} min" if r.get(k) is not None else "-"
+                           for k in ("train_s", "eval_s"))
+        outcome = ("failed | - | -" if r.get("error")
+                   else _pct(r["successes"], r["n_episodes"], r["wilson_95"]))
+        lines.append(f"| {label(r['policy'], s['tokenizer'])}{mark} | {r['lr']:g} | {r['steps']} | "
+                     f"{compute} | {outcome} | {sel}{walls} |")
+
+    if result.get("calibrations"):
+        lines += ["", "## Calibration (seconds per training step, log windows after the first)", "",
+                  "| policy | s/step | updt_s | data_s | steps for the budget | load before / after |",
+                  "|---|---|---|---|---|---|"]
+        for c in result["calibrations"].values():
+            if c.get("sec_per_step") is None:
+                lines.append(f"| {c['policy']} | failed | - | - | - | - |")
+                continue
+            lines.append(f"| {c['policy']} | {c['sec_per_step']:.3f} | {c['updt_s']:.3f} | "
+                         f"{c['data_s']:.3f} | {c['steps']} | "
+                         f"{c['load_before'][0]:.1f} / {c['load_after'][0]:.1f} |")
+    if result.get("failed"):
+        lines += ["", "## Failed", ""]
+        lines += [f"- `{f['name']}`: {f['error'].splitlines()[0]}" for f in result["failed"]]
+    lines += ["", "## Commands", ""]
+    for c in (result.get("calibrations") or {}).values():
+        lines += [f"- calibration `{c['policy']}`:", "  ```", f"  {shlex.join(c['cmd'])}", "  ```"]
+    for r in result["runs"]:
+        cmds = [r["train_cmd"], r["eval_cmd"]] + ([r["select_cmd"]] if r.get("select_cmd") else [])
+        lines += [f"- `{r['name']}`:", "  ```", *(f"  {shlex.join(c)}" for c in cmds), "  ```"]
+    return "\n".join(lines) + "\n"
+
+
+# --- main --------------------------------------------------------------------------------------------
+def _pool(jobs: list, fn, parallel: int) -> list:
+    """``fn(job)`` for every job, ``parallel`` at a time; each result or the exception it raised."""
+    def safe(job):
+        try:
+            return fn(job)
+        except Exception as e:  # noqa: BLE001 -- one failed run must not stop the others
+            return e
+
+    with ThreadPoolExecutor(max_workers=parallel) as pool:
+        return list(pool.map(safe, jobs))
+
+
+def plan_runs(args: argparse.Namespace, work: Path, steps: dict[str, int | str]) -> list[tuple[Run, Path]]:
+    runs = []
+    for policy in args.policies:
+        for lr in args.lrs:
+            run_dir = work / f"{policy}_lr{lr:g}"
+            ckpt = run_dir / "train" / "checkpoints" / "last" / "pretrained_model"
+            run = Run(policy, lr, steps[policy],
+                      train_cmd(args, policy, lr, run_dir / "train", steps[policy]),
+                      eval_cmd(args, ckpt, run_dir / "eval", args.eval_episodes, args.start_seed))
+            if args.select_episodes:
+                run.select_cmd = eval_cmd(args, ckpt, run_dir / "select", args.select_episodes,
+                                          args.select_start_seed)
+            runs.append((run, run_dir))
+    return runs
+
+
+def main(argv: list[str] | None = None) -> dict | None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    args = parse_args(argv)
+    work = Path(args.work_dir).resolve()
+    t0 = time.perf_counter()
+    load_start = list(os.getloadavg())
+    failed: list[dict] = []
+    if any(p in ICRT_FAMILY for p in args.policies):
+        logger.info("icrt_histat/bc_transformer options from %s: %s (batch %d for every policy)",
+                    args.icrt_args_file, " ".join(f"{k}={v}" for k, v in args.icrt_file_options),
+                    args.batch_size)
+
+    calibrations: dict[str, Calibration] = {}
+    if args.train_minutes is not None:
+        log_freq = calibration_log_freq(args.calibration_steps)
+        for policy in args.policies:  # lr does not change the cost of a step: the first one calibrates
+            cal_dir = work / f"calibrate_{policy}"
+            calibrations[policy] = Calibration(
+                policy, train_cmd(args, policy, args.lrs[0], cal_dir / "train", args.calibration_steps,
+                                  calibration=True), args.calibration_steps, log_freq)
+    if args.dry_run:
+        steps = {}
+        for policy, cal in calibrations.items():
+            cached = cached_calibration(cal, work / f"calibrate_{policy}", args)
+            steps[policy] = budget_steps(args.train_minutes, cached["sec_per_step"]) if cached else CALIBRATED
+            state = f"cached: {steps[policy]} steps" if cached else "to run"
+            print(f"# calibrate {policy} ({state})\n{shlex.join(cal.cmd)}\n")
+        for run, _ in plan_runs(args, work, {p: steps.get(p, args.steps) for p in args.policies}):
+            cmds = [run.train_cmd, run.eval_cmd] + ([run.select_cmd] if run.select_cmd else [])
+            print(f"# {run.name}\n" + "\n".join(shlex.join(c) for c in cmds) + "\n")
+        return None
+
+    steps: dict[str, int | str] = {p: args.steps for p in args.policies}
+    if calibrations:
+        logger.info("calibrating %d policies (%d steps each, %d at once)", len(calibrations),
+                    args.calibration_steps, args.parallel)
+        jobs = [(c, work / f"calibrate_{c.policy}", True) for c in calibrations.values()]
+        # The runs train P at a time, so each calibration should share the machine with P - 1 others:
+        # pad the last round with companion calibrations whose timings are thrown away.
+        to_run = [c for c, d, _ in jobs if not cached_calibration(c, d, args)]
+        for i in range((-len(to_run)) % args.parallel if to_run else 0):
+            base = to_run[i % len(to_run)]
+            comp_dir = work / f"calibrate_{base.policy}_companion"
+            comp = Calibration(base.policy, train_cmd(args, base.policy, args.lrs[0], comp_dir / "train",
+                                                      args.calibration_steps, calibration=True),
+                               args.calibration_steps, base.log_freq)
+            jobs.append((comp, comp_dir, False))
+            logger.info("calibration companion: %s again, so the last calibrations also run %d at once",
+                        base.policy, args.parallel)
+        outcomes = _pool(jobs, lambda job: calibrate(job[0], job[1], args, reuse=job[2]), args.parallel)
+        for (comp, _, _), out in zip(jobs[len(calibrations):], outcomes[len(calibrations):], strict=True):
+            if isinstance(out, Exception):  # only company: the budget does not depend on it
+                logger.warning("calibration companion %s failed (ignored): %s", comp.policy, out)
+        for policy, out in zip(list(calibrations), outcomes[:len(calibrations)], strict=True):
+            if isinstance(out, Exception):
+                failed.append({"name": f"calibrate_{policy}", "error": str(out)})
+                logger.error("calibration %s failed: %s", policy, out)
+                steps[policy] = CALIBRATED
+                continue
+            out.train_minutes = args.train_minutes
+            out.steps = budget_steps(args.train_minutes, out.sec_per_step)
+            calibrations[policy], steps[policy] = out, out.steps
+            logger.info("%s: %.3f s/step -> %d steps for %g min", policy, out.sec_per_step, out.steps,
+                        args.train_minutes)
+
+    planned = plan_runs(args, work, steps)
+    todo = [(run, d) for run, d in planned if isinstance(run.steps, int)]
+    for run, _ in planned:
+        if not isinstance(run.steps, int):
+            run.error = f"calibration of {run.policy} failed"
+    logger.info("%d runs (%s x lr %s), %d at once", len(todo), ",".join(args.policies),
+                ",".join(f"{x:g}" for x in args.lrs), args.parallel)
+    counter, lock = [0], threading.Lock()
+
+    def one(job):
+        run, run_dir = job
+        done = execute(run, run_dir, args)
+        with lock:
+            counter[0] += 1
+            logger.info("[%d/%d runs done] %s", counter[0], len(todo), run.name)
+        return done
+
+    for (run, _), out in zip(todo, _pool(todo, one, args.parallel), strict=True):
+        if isinstance(out, Exception):
+            run.error = str(out)
+            failed.append({"name": run.name, "error": str(out)})
+            logger.error("%s failed: %s", run.name, out)
+
+    internal = ("common_options", "policy_options", "env_options", "eval_options", "icrt_file_options",
+                "dry_run", "fresh")
+    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k not in internal}
+    settings["policy_defaults"] = {
+        p: merge(policy_defaults(args, p), [("--batch_size", str(args.batch_size))]) for p in args.policies}
+    settings["icrt_args_file_options"] = [f"{k}={v}" for k, v in args.icrt_file_options]
+    result = {
+        "settings": settings,
+        "machine": machine(),
+        "load_average_at_start": load_start,
+        "finished_utc": _utc(),
+        "total_wall_s": time.perf_counter() - t0,
+        "command": shlex.join([sys.executable, "benchmarks/policy_compare.py",
+                               *(sys.argv[1:] if argv is None else argv)]),
+        "calibrations": {p: asdict(c) for p, c in calibrations.items()},
+        "runs": [{**asdict(r), "name": r.name} for r, _ in planned],
+        "chosen": {p: r["name"] for p, r in choose([{**asdict(r), "name": r.name} for r, _ in planned],
+                                                    bool(args.select_episodes)).items()},
+        "chosen_on": "selection seeds" if args.select_episodes else "evaluation seeds (optimistic)",
+        "failed": failed,
+    }
+    out = Path(args.results)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    out.with_suffix(".md").write_text(markdown(result))
+    print(markdown(result))
+    logger.info("wrote %s and %s", out, out.with_suffix(".md"))
+    if failed:
+        logger.error("%d job(s) failed: %s (logs under %s)", len(failed),
+                     ", ".join(f["name"] for f in failed), work)
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(1 if (main() or {}).get("failed") else 0)
