@@ -2,16 +2,23 @@
 # `make demo`: the main job end to end on a CPU machine, offline.
 #   1. record scripted-expert demonstrations into a LeRobotDataset (lerobot-histat-record)
 #   2. train icrt_histat with the HiST-AT tokenizer (LeRobot's own lerobot-train)
-#   3. evaluate in simulation with LeRobot's own lerobot-eval (success rate + rollout videos)
-# Every knob is an environment variable; see README "Scaling the demo up".
+#   3. evaluate on new episodes with LeRobot's own lerobot-eval (success rate + rollout videos)
+# Every knob is an environment variable; see the README ("What make demo does").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 ENV_TYPE=${DEMO_ENV_TYPE:-maniskill}
-TASK=${DEMO_TASK:-PickCube-v1}
-EPISODES=${DEMO_EPISODES:-60}
-STEPS=${DEMO_STEPS:-3000}
-BATCH=${DEMO_BATCH:-16}
+if [ "$ENV_TYPE" = robosuite ]; then
+  TASK=${DEMO_TASK:-Lift}
+  ROBOT=${DEMO_ROBOT:-UR5e}
+else
+  TASK=${DEMO_TASK:-PickCube-v1}
+  ROBOT=${DEMO_ROBOT:-}
+fi
+EPISODES=${DEMO_EPISODES:-300}
+STEPS=${DEMO_STEPS:-4000}
+BATCH=${DEMO_BATCH:-32}
+WORKERS=${DEMO_WORKERS:-2}
 EVAL_EPISODES=${DEMO_EVAL_EPISODES:-50}
 DEVICE=${DEMO_DEVICE:-cpu}
 TOKENIZER=${DEMO_TOKENIZER:-histat}
@@ -21,39 +28,42 @@ EXTRA_TRAIN_ARGS=${DEMO_TRAIN_ARGS:-}
 export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
 BIN=.venv/bin
-DATA="$OUT/data/${TASK}"
-REPO_ID="local/demo_${TASK//[^A-Za-z0-9]/_}"
-TRAIN_DIR="$OUT/train_${TOKENIZER}"
-EVAL_DIR="$OUT/eval_${TOKENIZER}"
+ENV_ARGS=(--env.type="$ENV_TYPE" --env.task="$TASK" --env.obs_type=state)
+[ -n "$ROBOT" ] && ENV_ARGS+=(--env.robot="$ROBOT")
+NAME="${TASK}${ROBOT:+_$ROBOT}"
+DATA="$OUT/data/${NAME}"
+REPO_ID="local/demo_${NAME//[^A-Za-z0-9]/_}"
+TRAIN_DIR="$OUT/train_${NAME}_${TOKENIZER}"
+EVAL_DIR="$OUT/eval_${NAME}_${TOKENIZER}"
 mkdir -p "$OUT"
 T0=$SECONDS
 stage() { echo; echo "=== [$(date +%H:%M:%S)] $* ==="; STAGE_T0=$SECONDS; }
 done_stage() { echo "--- $1 took $((SECONDS - STAGE_T0)) s (total $((SECONDS - T0)) s)"; }
 
-stage "1/3 record ${EPISODES} ${ENV_TYPE}:${TASK} demonstrations with the scripted expert -> ${DATA}"
+stage "1/3 record ${EPISODES} ${ENV_TYPE}:${NAME} demonstrations with the scripted expert -> ${DATA}"
 # Resumable: a rerun keeps the episodes already recorded and adds only what is missing.
-$BIN/lerobot-histat-record --env.type="$ENV_TYPE" --env.task="$TASK" --env.obs_type=state \
-  --num_episodes="$EPISODES" --root="$DATA" --repo_id="$REPO_ID" --seed=0
+$BIN/lerobot-histat-record "${ENV_ARGS[@]}" --num_episodes="$EPISODES" --root="$DATA" --repo_id="$REPO_ID" --seed=0
 done_stage record
 
-stage "2/3 train icrt_histat (tokenizer=${TOKENIZER}) for ${STEPS} steps on ${DEVICE} -> ${TRAIN_DIR}"
+stage "2/3 train icrt_histat (tokenizer=${TOKENIZER}) for ${STEPS} steps, batch ${BATCH}, on ${DEVICE} -> ${TRAIN_DIR}"
 if [ -f "$TRAIN_DIR/checkpoints/last/pretrained_model/model.safetensors" ] && [ -z "${DEMO_RETRAIN:-}" ]; then
   echo "checkpoint exists; skipping training (set DEMO_RETRAIN=1 to train again)"
 else
   rm -rf "$TRAIN_DIR"
+  # The policy's defaults are the ones that learn (see the README); only the budget is set here.
   # shellcheck disable=SC2086
   $BIN/lerobot-train --policy.type=icrt_histat --policy.tokenizer.type="$TOKENIZER" \
     --dataset.repo_id="$REPO_ID" --dataset.root="$DATA" \
     --policy.device="$DEVICE" --policy.push_to_hub=false --wandb.enable=false \
-    --batch_size="$BATCH" --steps="$STEPS" --save_freq="$STEPS" --log_freq=100 \
-    --num_workers=2 --output_dir="$TRAIN_DIR" --job_name="demo_${TOKENIZER}" $EXTRA_TRAIN_ARGS
+    --batch_size="$BATCH" --steps="$STEPS" --save_freq="$STEPS" --log_freq=200 \
+    --num_workers="$WORKERS" --output_dir="$TRAIN_DIR" --job_name="demo_${TOKENIZER}" $EXTRA_TRAIN_ARGS
 fi
 done_stage train
 
 CKPT="$TRAIN_DIR/checkpoints/last/pretrained_model"
-stage "3/3 evaluate ${EVAL_EPISODES} episodes with lerobot-eval -> ${EVAL_DIR}"
+stage "3/3 evaluate ${EVAL_EPISODES} new episodes with lerobot-eval -> ${EVAL_DIR}"
 rm -rf "$EVAL_DIR"
-$BIN/lerobot-eval --policy.path="$CKPT" --env.type="$ENV_TYPE" --env.task="$TASK" --env.obs_type=state \
+$BIN/lerobot-eval --policy.path="$CKPT" "${ENV_ARGS[@]}" \
   --eval.n_episodes="$EVAL_EPISODES" --eval.batch_size=10 --policy.device="$DEVICE" \
   --output_dir="$EVAL_DIR" --seed=100000
 done_stage eval
@@ -78,10 +88,12 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 
 videos = sorted(str(p) for p in eval_dir.rglob("*.mp4"))
-print("\n=== demo finished in %d s ===" % total)
+print("\n=== demo finished in %d s (record + train + eval) ===" % total)
 if sr is not None and n:
-    lo, hi = wilson(round(sr * n / 100), n)
-    print(f"success rate : {sr:.1f}% over {n} episodes (95% Wilson interval {100 * lo:.1f}-{100 * hi:.1f}%)")
+    k = round(sr * n / 100)
+    lo, hi = wilson(k, n)
+    print(f"success rate : {k}/{n} = {sr:.1f}% on new episodes (seeds from 100000; 95% Wilson interval "
+          f"{100 * lo:.1f}-{100 * hi:.1f}%)")
 else:
     print(f"eval summary : {overall}")
 print(f"checkpoint   : {ckpt}")

@@ -45,7 +45,7 @@ def _cfg(tok: str = "histat", **kw) -> ICRTHistatConfig:
     base = dict(device="cpu", n_query_steps=4, chunk_size=3, max_prompt_steps=6, max_seq_len=32, d_model=32,
                 n_layers=2, n_heads=2, dropout=0.0, state_hidden_dim=32, image_feature_dim=16,
                 action_proj_hidden_dim=32, head_hidden_dim=32, temporal_ensemble_coeff=None,
-                queries_per_prompt=2, tokenizer=TokenizerConfig.get_choice_class(tok)())
+                queries_per_prompt=2, n_action_steps=1, tokenizer=TokenizerConfig.get_choice_class(tok)())
     if tok == "fast":
         base["tokenizer"] = TokenizerConfig.get_choice_class("fast")(seq_len=3, vocab_size=300)
     base.update(kw)
@@ -512,3 +512,30 @@ def test_chunk_ensembler_equals_lerobot_act_and_strides():
     ens.next_action(), ens.next_action()
     with pytest.raises(RuntimeError, match="n_action_steps"):
         ens.next_action()
+
+
+def test_ema_weights_follow_training_and_drive_inference(state_ds, tmp_path):
+    cfg = _cfg(ema_decay=0.9)
+    policy, pre, _ = _policy(state_ds, cfg)
+    before = policy.model_ema.head[0].weight.clone()
+    opt = cfg.get_optimizer_preset().build(policy.get_optim_params())
+    assert not any(p is q for g in opt.param_groups for p in g["params"] for q in policy.model_ema.parameters())
+    loss, _ = policy.forward(_batch(state_ds, cfg, pre))
+    loss.backward()
+    opt.step()
+    policy.update()  # first update: warm-up decay min(0.9, 1/10) = 0.1
+    new = policy.model.head[0].weight.detach()
+    torch.testing.assert_close(policy.model_ema.head[0].weight, 0.1 * before + 0.9 * new)
+    # Rollouts use the averaged weights; a plain copy of them gives the same actions.
+    frames = LeRobotDataset(state_ds.repo_id, root=state_ds.root)
+    plain, _, _ = _policy(state_ds, _cfg())
+    plain.model.load_state_dict(policy.model_ema.state_dict())
+    acts = []
+    for p in (policy, plain):
+        p.reset()
+        acts.append(torch.stack([p.select_action(_obs(frames[t], pre)) for t in range(3)]))
+    torch.testing.assert_close(acts[0], acts[1], atol=1e-6, rtol=0)
+    policy.save_pretrained(tmp_path / "ema")
+    loaded = ICRTHistatPolicy.from_pretrained(tmp_path / "ema")
+    torch.testing.assert_close(loaded.model_ema.head[0].weight, policy.model_ema.head[0].weight)
+    assert int(loaded.ema_updates) == 1

@@ -52,8 +52,11 @@ class ICRTHistatConfig(PreTrainedConfig):
     Args (the ones most likely to change):
         n_query_steps: query window N (steps) per training sample, and the longest query history a rollout
             keeps.
-        chunk_size: actions predicted per query observation (ICRT: 16).
-        n_action_steps: steps between two chunk predictions (the network runs once per n_action_steps).
+        chunk_size: actions predicted per query observation (ICRT: 16; 8 here, which generalised better on
+            our PickCube demonstrations: 69% vs 62% of 100 new episodes, see the README).
+        n_action_steps: steps between two chunk predictions (the network runs once per n_action_steps;
+            4 by default: with the temporal ensemble it gave the same success as 1 -- 90 vs 88 of 100 new
+            PickCube episodes -- at a quarter of the network calls).
         temporal_ensemble_coeff: ``None`` = plain chunk queue (the next action of the newest chunk).
             Otherwise the action executed at time t is the weighted mean of all stored chunks' predictions
             for t with weights ``exp(-coeff * i)``, ``i = 0`` for the OLDEST prediction (ACT's convention),
@@ -93,8 +96,8 @@ class ICRTHistatConfig(PreTrainedConfig):
     # Input / output structure.
     n_obs_steps: int = 1
     n_query_steps: int = 16
-    chunk_size: int = 16
-    n_action_steps: int = 1
+    chunk_size: int = 8
+    n_action_steps: int = 4
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -145,6 +148,9 @@ class ICRTHistatConfig(PreTrainedConfig):
     prompt_library_episodes_per_task: int = 4
     seed: int = 1000
 
+    # Moving average of the weights for inference (0 = off); lerobot-train updates it after every step.
+    ema_decay: float = 0.0
+
     # Inference.
     temporal_ensemble_coeff: float | None = -0.05
 
@@ -160,6 +166,8 @@ class ICRTHistatConfig(PreTrainedConfig):
         super().__post_init__()
         if self.n_obs_steps != 1:
             _invalid(f"icrt_histat uses one observation per token; got n_obs_steps={self.n_obs_steps}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            _invalid(f"--policy.ema_decay must be in [0, 1), got {self.ema_decay}")
         for name in ("n_query_steps", "chunk_size", "n_action_steps", "max_prompt_steps", "max_seq_len",
                      "queries_per_prompt", "prompt_library_episodes_per_task"):
             if getattr(self, name) < 1:

@@ -23,6 +23,7 @@ window; before an episode start the first action is repeated, as LeRobot pads).
 
 from __future__ import annotations
 
+import copy
 import logging
 import os
 from collections import deque
@@ -213,7 +214,32 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         self.model = ICRT(config)
         if self.model.tokenizer.requires_fit and not self.model.tokenizer.is_fitted and dataset_meta is not None:
             self._fit_tokenizer(dataset_meta, dataset_stats if dataset_stats is not None else dataset_meta.stats)
+        # Exponential moving average of the weights, used for inference (saved with the checkpoint).
+        self.model_ema = copy.deepcopy(self.model).requires_grad_(False) if config.ema_decay > 0 else None
+        self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long), persistent=config.ema_decay > 0)
         self.reset()
+
+    @property
+    def inference_model(self) -> ICRT:
+        """The weights rollouts use: the moving average when ``ema_decay > 0``, else the trained ones."""
+        return self.model_ema if self.model_ema is not None else self.model
+
+    @torch.no_grad()
+    def update(self) -> None:
+        """After each optimizer step (lerobot-train calls it): move the EMA weights towards the new ones.
+
+        The decay warms up as ``min(ema_decay, (1 + n) / (10 + n))`` so that early averages are not
+        dominated by the random initialisation; buffers (codebook usage, fitted tokenizer state) are copied.
+        """
+        if self.model_ema is None:
+            return
+        n = int(self.ema_updates)
+        decay = min(self.config.ema_decay, (1 + n) / (10 + n))
+        for p_ema, p in zip(self.model_ema.parameters(), self.model.parameters(), strict=True):
+            p_ema.lerp_(p.detach(), 1.0 - decay)
+        for b_ema, b in zip(self.model_ema.buffers(), self.model.buffers(), strict=True):
+            b_ema.copy_(b)
+        self.ema_updates += 1
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, strict: bool = True, **kwargs):
@@ -423,16 +449,16 @@ class ICRTHistatPolicy(PreTrainedPolicy):
                     torch.zeros(B, 0, dtype=torch.bool, device=device))
         rows = self.choose_prompts(batch, B).to(device)
         prompt = {k: v.index_select(0, rows) for k, v in split_prompt(batch).items() if isinstance(v, Tensor)}
-        p_x, p_valid, _ = self.model.prompt_tokens(prompt, with_losses=False)
+        p_x, p_valid, _ = self.inference_model.prompt_tokens(prompt, with_losses=False)
         return p_x, p_valid
 
     def _observation(self, batch: dict[str, Any], lead: int) -> dict[str, Tensor]:
-        keys = self.model.obs_encoder.keys
+        keys = self.inference_model.obs_encoder.keys
         missing = [k for k in keys if k not in batch]
         if missing:
             raise ObservationShapeError(f"observation is missing {missing}; the policy needs {keys}")
         obs = {k: batch[k] for k in keys}
-        self.model.obs_encoder.check(obs, lead=lead)
+        self.inference_model.obs_encoder.check(obs, lead=lead)
         return obs
 
     @torch.no_grad()
@@ -444,7 +470,7 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         ``batch["action"] (B, T-1, A)``; at most the last ``n_query_steps`` steps are used, as in training.
         ``select_action``'s rollout state is neither read nor changed.
         """
-        m = self.model
+        m = self.inference_model
         key = m.obs_encoder.keys[0]
         windowed = batch[key].ndim == len(self.config.input_features[key].shape) + 2
         obs = self._observation(batch, lead=2 if windowed else 1)
@@ -478,13 +504,13 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         obs = self._observation(batch, lead=1)
         B = next(iter(obs.values())).shape[0]
         if self._context is None:
-            self._context = RolloutContext(self.model.decoder, self.config.n_query_steps)
+            self._context = RolloutContext(self.inference_model.decoder, self.config.n_query_steps)
             self._context.start(*self._encode_prompts(batch, B, next(iter(obs.values())).device))
         elif self._context.batch_size != B:
             raise ValueError(f"batch size changed from {self._context.batch_size} to {B} mid-rollout; call reset()")
         self._pending_obs.append(obs)
         if self._steps % self.config.n_action_steps == 0:  # a new chunk every n_action_steps steps
-            chunk = self.model.chunks(self._flush()[:, -1])
+            chunk = self.inference_model.chunks(self._flush()[:, -1])
             if self._ensembler is not None:
                 self._ensembler.add(chunk)
             else:
@@ -497,7 +523,7 @@ class ICRTHistatPolicy(PreTrainedPolicy):
 
     def _flush(self) -> Tensor:
         """Append the pending ``[a_s, o_s+1, ..., a_t-1, o_t]`` to the context; their decoder outputs."""
-        m = self.model
+        m = self.inference_model
         obs = {k: torch.stack([o[k] for o in self._pending_obs], dim=1) for k in self._pending_obs[0]}
         tokens = m.observation_tokens(obs)
         if self._pending_actions:
