@@ -15,10 +15,16 @@ else
   TASK=${DEMO_TASK:-PickCube-v1}
   ROBOT=${DEMO_ROBOT:-}
 fi
-EPISODES=${DEMO_EPISODES:-300}
-STEPS=${DEMO_STEPS:-4000}
-BATCH=${DEMO_BATCH:-32}
+EPISODES=${DEMO_EPISODES:-500}
+STEPS=${DEMO_STEPS:-3000}
+BATCH=${DEMO_BATCH:-16}
 WORKERS=${DEMO_WORKERS:-2}
+# bfloat16 autocast where the CPU multiplies bf16 natively (AMX / AVX512-BF16; elsewhere it is emulated
+# and slower) or on a GPU.
+AMP=${DEMO_AMP:-auto}
+if [ "$AMP" = auto ]; then
+  if [ "${DEMO_DEVICE:-cpu}" != cpu ] || grep -qE "amx_bf16|avx512_bf16" /proc/cpuinfo 2>/dev/null; then AMP=true; else AMP=false; fi
+fi
 EVAL_EPISODES=${DEMO_EVAL_EPISODES:-50}
 DEVICE=${DEMO_DEVICE:-cpu}
 TOKENIZER=${DEMO_TOKENIZER:-histat}
@@ -45,7 +51,7 @@ stage "1/3 record ${EPISODES} ${ENV_TYPE}:${NAME} demonstrations with the script
 $BIN/lerobot-histat-record "${ENV_ARGS[@]}" --num_episodes="$EPISODES" --root="$DATA" --repo_id="$REPO_ID" --seed=0
 done_stage record
 
-stage "2/3 train icrt_histat (tokenizer=${TOKENIZER}) for ${STEPS} steps, batch ${BATCH}, on ${DEVICE} -> ${TRAIN_DIR}"
+stage "2/3 train icrt_histat (tokenizer=${TOKENIZER}) for ${STEPS} steps, batch ${BATCH}, on ${DEVICE} (bf16 autocast: ${AMP}) -> ${TRAIN_DIR}"
 if [ -f "$TRAIN_DIR/checkpoints/last/pretrained_model/model.safetensors" ] && [ -z "${DEMO_RETRAIN:-}" ]; then
   echo "checkpoint exists; skipping training (set DEMO_RETRAIN=1 to train again)"
 else
@@ -54,7 +60,7 @@ else
   # shellcheck disable=SC2086
   $BIN/lerobot-train --policy.type=icrt_histat --policy.tokenizer.type="$TOKENIZER" \
     --dataset.repo_id="$REPO_ID" --dataset.root="$DATA" \
-    --policy.device="$DEVICE" --policy.push_to_hub=false --wandb.enable=false \
+    --policy.device="$DEVICE" --policy.use_amp="$AMP" --policy.push_to_hub=false --wandb.enable=false \
     --batch_size="$BATCH" --steps="$STEPS" --save_freq="$STEPS" --log_freq=200 \
     --num_workers="$WORKERS" --output_dir="$TRAIN_DIR" --job_name="demo_${TOKENIZER}" $EXTRA_TRAIN_ARGS
 fi

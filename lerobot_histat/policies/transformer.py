@@ -151,6 +151,7 @@ class Attention(nn.Module):
     def __init__(self, cfg: DecoderConfig):
         super().__init__()
         self.n_heads, self.head_dim = cfg.n_heads, cfg.d_model // cfg.n_heads
+        self.scale = self.head_dim ** -0.5
         self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model, bias=False)
         self.proj = nn.Linear(cfg.d_model, cfg.d_model, bias=False)
         self.dropout = cfg.dropout
@@ -164,10 +165,15 @@ class Attention(nn.Module):
         q, k, v = qk[0], qk[1], qkv[2]
         if cache is not None:
             k, v = cache.append(layer, k, v)
-        if mask is not None and mask.dtype != q.dtype:  # e.g. bf16 under autocast
-            mask = mask.to(q.dtype)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
-                                           dropout_p=self.dropout if self.training else 0.0)
+        p = self.dropout if self.training else 0.0
+        if mask is None:  # fused kernels
+            y = F.scaled_dot_product_attention(q, k, v, is_causal=is_causal, dropout_p=p)
+        else:
+            # With an additive mask the plain formulation is as fast as PyTorch's CPU kernel in float32 and
+            # about twice as fast in bfloat16 (autocast), whose masked backward is slow.
+            att = torch.matmul(q, k.transpose(-2, -1)) * self.scale + mask.to(q.dtype)
+            att = F.dropout(att.softmax(-1), p, self.training)
+            y = torch.matmul(att.to(v.dtype), v)
         return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, T, C)))
 
 
