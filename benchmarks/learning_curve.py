@@ -13,6 +13,8 @@ Writes ``results/learning_curve.json`` and ``results/learning_curve.png``.
 
     python benchmarks/learning_curve.py                         # PickCube, the demo's settings
     python benchmarks/learning_curve.py --env-type robosuite --task Lift --robot UR5e
+    # read the curve off a finished `make demo` run (it saves a checkpoint every 500 steps)
+    python benchmarks/learning_curve.py --train-dir outputs/demo/train_PickCube-v1_histat
 """
 
 from __future__ import annotations
@@ -36,13 +38,11 @@ REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    c = (p + z * z / (2 * n)) / (1 + z * z / n)
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, c - h), min(1.0, c + h)
+def wilson(successes: int, n: int) -> tuple[float, float]:
+    """95% Wilson score interval (0-1), scipy's, as the experts' evaluation reports it."""
+    from lerobot_histat.experts.evaluate import wilson_interval
+
+    return wilson_interval(successes, n) if n else (0.0, 1.0)
 
 
 def env_args(a) -> list[str]:
@@ -117,31 +117,42 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=100000)
     ap.add_argument("--val-episodes", type=int, default=20)
     ap.add_argument("--train-args", default="", help="extra lerobot-train options")
+    ap.add_argument("--train-dir", type=Path, default=None,
+                    help="an existing lerobot-train output dir (e.g. the demo's) to evaluate instead of training; "
+                         "its log is read from <train-dir>.log when present")
     ap.add_argument("--out", type=Path, default=REPO / "results" / "learning_curve.json")
     a = ap.parse_args(argv)
     demo = (REPO / "examples" / "demo.sh").read_text()
-    default = lambda name, d: int(re.search(rf"{name}=\$\{{DEMO_{name}:-(\d+)\}}", demo).group(1)) if re.search(  # noqa: E731
-        rf"{name}=\$\{{DEMO_{name}:-(\d+)\}}", demo) else d
-    demos = a.demos or default("EPISODES", 200)
-    steps = a.steps or default("STEPS", 3000)
+    # examples/demo.sh: `if [ robosuite ]; then EPISODES=${DEMO_EPISODES:-200}; else EPISODES=...:-500}; fi`
+    eps = re.findall(r"EPISODES=\$\{DEMO_EPISODES:-(\d+)\}", demo) or ["500"]
+    demos = a.demos or int(eps[0] if a.env_type == "robosuite" else eps[-1])
+    steps = a.steps or int((re.findall(r"STEPS=\$\{DEMO_STEPS:-(\d+)\}", demo) or ["3000"])[0])
+    if a.train_dir is not None:  # what that run really used
+        train_cfg = json.loads((a.train_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json").read_text())
+        steps = int(train_cfg["steps"])
+        info = Path(train_cfg["dataset"]["root"]) / "meta" / "info.json"
+        demos = json.loads(info.read_text())["total_episodes"] if info.is_file() else demos
     every = a.every or max(1, steps // 6)
 
     tag = f"{a.env_type}_{a.task}_{a.robot or 'default'}".replace("-", "_")
     work = REPO / "outputs" / "learning_curve" / tag
     data, val = work / "data", work / "val"
-    record(a, data, f"local/lc_{tag}", demos, seed=0)
     record(a, val, f"local/lc_{tag}_val", a.val_episodes, seed=50000)
-    train_dir = work / "train"
+    train_dir = a.train_dir or work / "train"
+    train_log = train_dir.with_suffix(".log") if a.train_dir else work / "train.log"
     t0 = time.perf_counter()
-    if not (train_dir / "checkpoints" / "last").exists():
+    if a.train_dir is None and not (train_dir / "checkpoints" / "last").exists():
+        record(a, data, f"local/lc_{tag}", demos, seed=0)
         cmd = [str(BIN / "lerobot-train"), *demo_train_args(), *a.train_args.split(), f"--dataset.repo_id=local/lc_{tag}",
                f"--dataset.root={data}", f"--steps={steps}", f"--save_freq={every}", "--log_freq=50",
                "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
                f"--output_dir={train_dir}", "--job_name=learning_curve"]
         log = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-        (work / "train.log").write_text(log)
+        train_log.write_text(log)
+    if not (train_dir / "checkpoints").is_dir():
+        raise SystemExit(f"{train_dir} has no checkpoints/ folder: pass a lerobot-train --output_dir that finished")
     train_s = time.perf_counter() - t0
-    log = (work / "train.log").read_text() if (work / "train.log").exists() else ""
+    log = train_log.read_text() if train_log.exists() else ""
     train_l1 = [(int(m.group(1).replace("K", "000")), float(m.group(2)))
                 for m in re.finditer(r"step:(\d+K?) .*?l1_loss:([\d.]+)", log)]
 
@@ -159,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
 
     result = {"machine": {"cpu": cpu_model(), "cores": os.cpu_count()},
               "command": " ".join(["benchmarks/learning_curve.py", *(argv or sys.argv[1:])]),
-              "env": env_args(a), "demos": demos, "steps": steps, "train_s": train_s, "train_l1": train_l1,
+              "env": env_args(a), "train_dir": str(train_dir), "demos": demos, "steps": steps, "train_s": train_s, "train_l1": train_l1,
               "points": points}
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(result, indent=2))

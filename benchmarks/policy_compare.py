@@ -156,14 +156,11 @@ class Calibration:
 
 
 # --- arithmetic --------------------------------------------------------------------------------------
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate (sound for small n and rates near 0 or 1)."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
+def wilson(successes: int, n: int) -> tuple[float, float]:
+    """95% Wilson score interval (0-1), scipy's, as the experts' evaluation reports it."""
+    from lerobot_histat.experts.evaluate import wilson_interval
+
+    return wilson_interval(successes, n) if n else (0.0, 1.0)
 
 
 def parse_train_log(text: str) -> list[dict]:

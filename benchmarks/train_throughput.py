@@ -3,8 +3,8 @@
 Measured in one run, on the CPU (or ``--device cuda``):
 
 1. **The machine's matmul rate**: fp32 GEMMs (4096^2 and the shapes of the decoder's layers at the demo
-   size), with the same thread count as the training runs. bf16 is printed too (AMX/tensor cores), for
-   reference; the training runs below use fp32.
+   size), with the same thread count as the training runs, and bf16 (AMX / tensor cores): the demo
+   trains under bf16 autocast where the CPU has it, and those rows are compared with the bf16 rate.
 2. **Bare model step** (forward + backward + grad clip + AdamW, no data loading) of ``icrt_histat`` at the
    demo's settings (``configs/icrt_histat_cpu.args`` + the model options of ``examples/demo.sh``), with
    state observations and with one 64x64 camera, on batches made by the real pre-processor from a recorded
@@ -20,7 +20,7 @@ Measured in one run, on the CPU (or ``--device cuda``):
 ``--baseline-samples-per-s`` (default 20, the issue's measurement of the previous release on this machine
 kind: ``updt_s`` 0.74-0.81 s per batch of 16) gives the speed-up column.
 
-    python benchmarks/train_throughput.py            # full run (~15 min on 2 cores)
+    python benchmarks/train_throughput.py            # full run (~20 min on 2 cores)
     python benchmarks/train_throughput.py --quick    # fewer steps
 
 Writes ``results/train_throughput.json`` and ``results/train_throughput.md``.
@@ -109,6 +109,15 @@ def matmul_rates(device: str, d_model: int, tokens: int) -> dict:
     return out
 
 
+def native_bf16() -> bool:
+    """Whether this CPU multiplies bf16 in hardware (AMX or AVX512-BF16), as examples/demo.sh checks."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
 # -- 2. bare model step -------------------------------------------------------------------------------
 def build(policy_type: str, root: Path, repo_id: str, extra: list[str], device: str):
     import draccus
@@ -139,7 +148,9 @@ def batches(ds, pre, batch_size: int, n: int, seed: int = 0) -> list[dict]:
     return out
 
 
-def bare_step(cfg, policy, pre, ds, batch_size: int, steps: int, device: str) -> dict:
+def bare_step(cfg, policy, pre, ds, batch_size: int, steps: int, device: str, amp: bool = False) -> dict:
+    import contextlib
+
     from torch.utils.flop_counter import FlopCounterMode
 
     bs = batches(ds, pre, batch_size, 4)
@@ -148,7 +159,10 @@ def bare_step(cfg, policy, pre, ds, batch_size: int, steps: int, device: str) ->
     policy.train()
 
     def step(b):
-        loss, _ = policy.forward(b)
+        # As lerobot-train's --policy.use_amp does (accelerate's autocast, bf16 on a CPU).
+        ctx = torch.autocast(device.split(":")[0], dtype=torch.bfloat16) if amp else contextlib.nullcontext()
+        with ctx:
+            loss, _ = policy.forward(b)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), clip)
         optimizer.step()
@@ -213,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     steps = 8 if args.quick else 30
-    train_steps = 60 if args.quick else 300
+    train_steps = 60 if args.quick else 200
 
     state = record("pickcube_state60", camera=False, episodes=60)
     camera = record("pickcube_cam30", camera=True, episodes=30)
@@ -221,12 +235,17 @@ def main(argv: list[str] | None = None) -> int:
     bs = batch_size_of_demo()
     chunk = next((int(a.split("=")[1]) for a in policy_args if a.startswith("--policy.chunk_size=")), 16)
     act_args = ["--policy.type=act", f"--policy.chunk_size={chunk}", f"--policy.n_action_steps={chunk}"]
+    # (policy type, options, data, bf16 autocast). The demo turns autocast on where the CPU multiplies bf16
+    # natively (examples/demo.sh, DEMO_AMP=auto); those rows are measured against the bf16 matmul rate.
     configs = {
-        "icrt_histat, state": ("icrt_histat", policy_args, state),
-        "icrt_histat, 64x64 camera": ("icrt_histat", policy_args, camera),
-        "LeRobot ACT, state": ("act", act_args, state),
-        "LeRobot ACT, 64x64 camera": ("act", act_args, camera),
+        "icrt_histat, state": ("icrt_histat", policy_args, state, False),
+        "icrt_histat, 64x64 camera": ("icrt_histat", policy_args, camera, False),
+        "LeRobot ACT, state": ("act", act_args, state, False),
+        "LeRobot ACT, 64x64 camera": ("act", act_args, camera, False),
     }
+    if args.device != "cpu" or native_bf16():
+        configs["icrt_histat, state, bf16 autocast (demo)"] = ("icrt_histat", policy_args, state, True)
+        configs["LeRobot ACT, state, bf16 autocast"] = ("act", act_args, state, True)
     info = {"cpu": cpu_model(platform.processor() or "unknown"), "cores": os.cpu_count(), "threads": args.threads,
             "torch": torch.__version__, "device": args.device, "load_average_start": list(os.getloadavg())}
     print(f"machine: {info['cpu']}, {info['cores']} cores, {args.threads} torch threads, load {info['load_average_start']}")
@@ -237,42 +256,48 @@ def main(argv: list[str] | None = None) -> int:
           f"{rates['bfloat16']['best']:.0f} GFLOP/s")
 
     rows = {}
-    for name, (ptype, pargs, (root, repo_id)) in configs.items():
+    for name, (ptype, pargs, (root, repo_id), amp) in configs.items():
         torch.manual_seed(0)
         cfg, policy, pre, ds = build(ptype, root, repo_id, pargs, args.device)
-        bare = bare_step(cfg, policy, pre, ds, bs, steps, args.device)
-        bare["fraction_of_fp32_matmul_rate"] = bare["achieved_gflops"] / fp32
+        bare = bare_step(cfg, policy, pre, ds, bs, steps, args.device, amp=amp)
+        dtype = "bfloat16" if amp else "float32"
+        bare["matmul_dtype"] = dtype
+        bare["fraction_of_matmul_rate"] = bare["achieved_gflops"] / rates[dtype]["best"]
         row = {"bare_step": bare}
-        print(f"{name:28s} bare step: {bare['samples_per_s']:7.1f} samples/s, {bare['flops_per_sample'] / 1e9:.2f} "
-              f"GFLOP/sample, {bare['achieved_gflops']:.0f} GFLOP/s = {100 * bare['fraction_of_fp32_matmul_rate']:.0f}% "
-              "of fp32 matmul", flush=True)
+        print(f"{name:40s} bare step: {bare['samples_per_s']:7.1f} samples/s, {bare['flops_per_sample'] / 1e9:.2f} "
+              f"GFLOP/sample, {bare['achieved_gflops']:.0f} GFLOP/s = {100 * bare['fraction_of_matmul_rate']:.0f}% "
+              f"of the {dtype} matmul rate", flush=True)
         if not args.skip_lerobot_train:
             out = REPO / "outputs" / "bench_train" / re.sub(r"\W+", "_", name)
-            loop = lerobot_train([f"--policy.type={ptype}", *[a for a in pargs if "type=" not in a[:16]]], root,
+            loop = lerobot_train([f"--policy.type={ptype}", *[a for a in pargs if "type=" not in a[:16]],
+                                  f"--policy.use_amp={str(amp).lower()}"], root,
                                  repo_id, bs, train_steps, args.workers, args.device, out, args.threads)
             loop["speedup_vs_baseline"] = loop["samples_per_s"] / args.baseline_samples_per_s
             row["lerobot_train"] = loop
-            print(f"{'':28s} lerobot-train: {loop['samples_per_s']:7.1f} samples/s (updt_s {loop['updt_s']:.3f}, "
+            print(f"{'':40s} lerobot-train: {loop['samples_per_s']:7.1f} samples/s (updt_s {loop['updt_s']:.3f}, "
                   f"data_s {loop['data_s']:.3f}) = {loop['speedup_vs_baseline']:.1f}x the baseline", flush=True)
         rows[name] = row
         del policy
 
     info["load_average_end"] = list(os.getloadavg())
+    demo_row = rows.get("icrt_histat, state, bf16 autocast (demo)", rows["icrt_histat, state"])
     result = {"machine": info, "command": " ".join(["benchmarks/train_throughput.py", *(argv or sys.argv[1:])]),
               "batch_size": bs, "demo_policy_args": policy_args, "matmul_rate_gflops": rates,
               "baseline_samples_per_s": args.baseline_samples_per_s, "runs": rows,
-              "targets": {"lerobot_train_5x_baseline": rows["icrt_histat, state"].get("lerobot_train", {}).get(
+              "targets": {"lerobot_train_5x_baseline_at_demo_settings": demo_row.get("lerobot_train", {}).get(
                               "speedup_vs_baseline", float("nan")) >= 5,
-                          "bare_step_50pct_matmul": rows["icrt_histat, state"]["bare_step"][
-                              "fraction_of_fp32_matmul_rate"] >= 0.5}}
+                          "bare_step_50pct_matmul_fp32": rows["icrt_histat, state"]["bare_step"][
+                              "fraction_of_matmul_rate"] >= 0.5,
+                          "bare_step_50pct_matmul_at_demo_settings": demo_row["bare_step"][
+                              "fraction_of_matmul_rate"] >= 0.5}}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
-    lines = ["| configuration | bare step samples/s | GFLOP/sample | GFLOP/s | % of fp32 matmul rate | "
+    lines = ["| configuration | bare step samples/s | GFLOP/sample | GFLOP/s | % of matmul rate (dtype) | "
              "lerobot-train samples/s | data_s / updt_s | vs baseline |", "|---|---|---|---|---|---|---|---|"]
     for name, row in rows.items():
         b, lt = row["bare_step"], row.get("lerobot_train")
         lines.append(f"| {name} | {b['samples_per_s']:.1f} | {b['flops_per_sample'] / 1e9:.2f} | {b['achieved_gflops']:.0f} | "
-                     f"{100 * b['fraction_of_fp32_matmul_rate']:.0f}% | "
+                     f"{100 * b['fraction_of_matmul_rate']:.0f}% ({b['matmul_dtype']}) | "
                      + (f"{lt['samples_per_s']:.1f} | {lt['data_s']:.3f} / {lt['updt_s']:.3f} | "
                         f"{lt['speedup_vs_baseline']:.1f}x |" if lt else "- | - | - |"))
     md = (f"Machine: {info['cpu']}, {info['cores']} cores, {args.threads} torch threads, {args.device}; "

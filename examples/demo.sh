@@ -15,15 +15,19 @@ else
   TASK=${DEMO_TASK:-PickCube-v1}
   ROBOT=${DEMO_ROBOT:-}
 fi
-EPISODES=${DEMO_EPISODES:-500}
+# Enough demonstrations to cover the task's variation (see results/learning_debug.md: 60 PickCube demos
+# are memorised, 500 generalise). robosuite Lift episodes are about twice as long as PickCube's.
+if [ "$ENV_TYPE" = robosuite ]; then EPISODES=${DEMO_EPISODES:-200}; else EPISODES=${DEMO_EPISODES:-500}; fi
 STEPS=${DEMO_STEPS:-3000}
 BATCH=${DEMO_BATCH:-16}
 WORKERS=${DEMO_WORKERS:-2}
-# bfloat16 autocast where the CPU multiplies bf16 natively (AMX / AVX512-BF16; elsewhere it is emulated
-# and slower) or on a GPU.
+# A checkpoint every SAVE_FREQ steps: benchmarks/learning_curve.py --train-dir reads the curve off them.
+SAVE_FREQ=${DEMO_SAVE_FREQ:-500}
+# bfloat16 autocast on a GPU. On a CPU it is off by default: even with AMX, LeRobot's training loop ran
+# slower under autocast here (updt_s 0.33 vs 0.28 s per batch of 16 on 2 cores); DEMO_AMP=true turns it on.
 AMP=${DEMO_AMP:-auto}
 if [ "$AMP" = auto ]; then
-  if [ "${DEMO_DEVICE:-cpu}" != cpu ] || grep -qE "amx_bf16|avx512_bf16" /proc/cpuinfo 2>/dev/null; then AMP=true; else AMP=false; fi
+  if [ "${DEMO_DEVICE:-cpu}" != cpu ]; then AMP=true; else AMP=false; fi
 fi
 EVAL_EPISODES=${DEMO_EVAL_EPISODES:-50}
 DEVICE=${DEMO_DEVICE:-cpu}
@@ -61,8 +65,9 @@ else
   $BIN/lerobot-train --policy.type=icrt_histat --policy.tokenizer.type="$TOKENIZER" \
     --dataset.repo_id="$REPO_ID" --dataset.root="$DATA" \
     --policy.device="$DEVICE" --policy.use_amp="$AMP" --policy.push_to_hub=false --wandb.enable=false \
-    --batch_size="$BATCH" --steps="$STEPS" --save_freq="$STEPS" --log_freq=200 \
-    --num_workers="$WORKERS" --output_dir="$TRAIN_DIR" --job_name="demo_${TOKENIZER}" $EXTRA_TRAIN_ARGS
+    --batch_size="$BATCH" --steps="$STEPS" --save_freq="$SAVE_FREQ" --log_freq=100 \
+    --num_workers="$WORKERS" --output_dir="$TRAIN_DIR" --job_name="demo_${TOKENIZER}" $EXTRA_TRAIN_ARGS \
+    2>&1 | tee "$TRAIN_DIR.log"
 fi
 done_stage train
 

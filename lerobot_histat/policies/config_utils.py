@@ -22,3 +22,21 @@ def invalid_config(policy_type: str, message: str) -> None:
     instantiate class ...", so the reason is also logged, which prints it above draccus's line."""
     logger.error("invalid %s config: %s", policy_type, message)
     raise ValueError(message)
+
+
+def check_dataset_features(config, meta) -> None:
+    """Refuse a dataset whose features do not match the policy config's (name and shape), before training."""
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    feats = dataset_to_policy_features(meta.features)
+    for key, ft in {**config.input_features, **config.output_features}.items():
+        if key not in feats:
+            raise ValueError(
+                f"the policy config has feature {key!r} but the dataset {meta.repo_id!r} does not (it has "
+                f"{sorted(feats)}); train with a matching dataset or clear --policy.input_features"
+            )
+        if tuple(feats[key].shape) != tuple(ft.shape):
+            raise ValueError(
+                f"feature {key!r} has shape {tuple(feats[key].shape)} in dataset {meta.repo_id!r} but "
+                f"{tuple(ft.shape)} in the policy config; they must match (resize the data or retrain)"
+            )

@@ -70,6 +70,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_histat.compat import missing_internal_error
 from lerobot_histat.policies.act_histat.configuration_act_histat import ACTHistatConfig
+from lerobot_histat.policies.config_utils import check_dataset_features
 from lerobot_histat.policies.model_card import PolicyCardSpec, build_model_card
 from lerobot_histat.tokenizers.base import ActionTokenizer, TokenizerOutput, make_tokenizer
 
@@ -134,7 +135,7 @@ class ACTHistatPolicy(ACTPolicy):
             )
         super().__init__(config)  # validate_features, LeRobot's ACT model without the cVAE, reset()
         if dataset_meta is not None:
-            self._check_dataset_features(dataset_meta)
+            check_dataset_features(self.config, dataset_meta)
         self.action_encoder = TokenizerLatentEncoder(config)
         self._pending_latent: Tensor | None = None
         self._latent_fed = False
@@ -160,22 +161,6 @@ class ACTHistatPolicy(ACTPolicy):
         return self.action_encoder.tokenizer
 
     # -- setup ---------------------------------------------------------------------------------------
-    def _check_dataset_features(self, meta) -> None:
-        from lerobot.utils.feature_utils import dataset_to_policy_features
-
-        feats = dataset_to_policy_features(meta.features)
-        for key, ft in {**self.config.input_features, **self.config.output_features}.items():
-            if key not in feats:
-                raise ValueError(
-                    f"the policy config has feature {key!r} but the dataset {meta.repo_id!r} does not (it has "
-                    f"{sorted(feats)}); train with a matching dataset or clear --policy.input_features"
-                )
-            if tuple(feats[key].shape) != tuple(ft.shape):
-                raise ValueError(
-                    f"feature {key!r} has shape {tuple(feats[key].shape)} in dataset {meta.repo_id!r} but "
-                    f"{tuple(ft.shape)} in the policy config; they must match (resize the data or retrain)"
-                )
-
     def _fit_tokenizer(self, meta, stats: dict[str, dict[str, Any]] | None) -> None:
         """Fit dataset-dependent tokenizer state on the dataset's actions, normalised as LeRobot's
         pre-processor normalises them (same statistics, same mapping, same code). All episodes are used,

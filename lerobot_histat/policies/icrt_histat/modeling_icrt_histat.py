@@ -45,6 +45,7 @@ from lerobot_histat.policies.icrt_histat.configuration_icrt_histat import (
     ICRTHistatConfig,
 )
 from lerobot_histat.policies.icrt_histat.processor_icrt_histat import ACTION_TIMESTAMPS, PROMPT, PROMPT_INDEX
+from lerobot_histat.policies.config_utils import check_dataset_features
 from lerobot_histat.policies.model_card import build_model_card
 from lerobot_histat.policies.observation_encoder import ObservationEncoder, ObservationShapeError, mlp
 from lerobot_histat.policies.transformer import CausalDecoder, DecoderConfig, RolloutContext
@@ -206,7 +207,7 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
         if dataset_meta is not None:
-            self._check_dataset_features(dataset_meta)
+            check_dataset_features(self.config, dataset_meta)
             if config.prompt_dataset_repo_id is None:
                 # The pre-processor draws training prompts from here (and keeps a few for inference).
                 config.prompt_dataset_repo_id = dataset_meta.repo_id
@@ -261,22 +262,6 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         return super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
 
     # -- setup helpers -------------------------------------------------------------------------------
-    def _check_dataset_features(self, meta) -> None:
-        from lerobot.utils.feature_utils import dataset_to_policy_features
-
-        feats = dataset_to_policy_features(meta.features)
-        for key, ft in {**self.config.input_features, **self.config.output_features}.items():
-            if key not in feats:
-                raise ValueError(
-                    f"the policy config has feature {key!r} but the dataset {meta.repo_id!r} does not (it has "
-                    f"{sorted(feats)}); train with a matching dataset or clear --policy.input_features"
-                )
-            if tuple(feats[key].shape) != tuple(ft.shape):
-                raise ValueError(
-                    f"feature {key!r} has shape {tuple(feats[key].shape)} in dataset {meta.repo_id!r} but "
-                    f"{tuple(ft.shape)} in the policy config; they must match (resize or retrain)"
-                )
-
     def _fit_tokenizer(self, meta, stats) -> None:
         """Fit FAST/binning on the training actions, normalised as the pre-processor will normalise them."""
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
