@@ -24,6 +24,7 @@ import json
 import math
 import os
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -96,8 +97,13 @@ def success(ckpt: Path, a, out: Path) -> dict:
     cmd = [str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", *env_args(a), f"--eval.n_episodes={a.episodes}",
            f"--eval.batch_size={min(10, a.episodes)}", "--policy.device=cpu", f"--output_dir={out}",
            f"--seed={a.seed}"]
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    info = json.loads((out / "eval_info.json").read_text())
+    done = out / "eval_info.json"
+    stamp = out / "command.json"  # a rerun reuses an evaluation made by the same command
+    if not (done.is_file() and stamp.is_file() and json.loads(stamp.read_text()) == cmd):
+        shutil.rmtree(out, ignore_errors=True)
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        stamp.write_text(json.dumps(cmd))
+    info = json.loads(done.read_text())
     overall = info.get("overall", info.get("aggregated", {}))
     n = int(overall.get("n_episodes", a.episodes))
     k = round(overall["pc_success"] * n / 100)
