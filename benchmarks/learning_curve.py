@@ -159,8 +159,11 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{train_dir} has no checkpoints/ folder: pass a lerobot-train --output_dir that finished")
     train_s = time.perf_counter() - t0
     log = train_log.read_text() if train_log.exists() else ""
-    train_l1 = [(int(m.group(1).replace("K", "000")), float(m.group(2)))
-                for m in re.finditer(r"step:(\d+K?) .*?l1_loss:([\d.]+)", log)]
+    # LeRobot prints steps rounded ("step:1K"), so number the log windows: one every log_freq steps.
+    log_freq = json.loads((train_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json")
+                          .read_text()).get("log_freq", 100) if (train_dir / "checkpoints" / "last").exists() else 100
+    train_l1 = [((i + 1) * log_freq, float(m.group(1)))
+                for i, m in enumerate(re.finditer(r"step:\S+ .*?l1_loss:([\d.]+)", log))]
 
     points = []
     for ckpt_dir in sorted((train_dir / "checkpoints").iterdir()):
