@@ -234,7 +234,9 @@ def main(argv: list[str] | None = None) -> int:
     policy_args = demo_policy_args()
     bs = batch_size_of_demo()
     chunk = next((int(a.split("=")[1]) for a in policy_args if a.startswith("--policy.chunk_size=")), 16)
-    act_args = ["--policy.type=act", f"--policy.chunk_size={chunk}", f"--policy.n_action_steps={chunk}"]
+    # No ImageNet weights for ACT's ResNet: they would be downloaded, and nothing is fetched here.
+    act_args = ["--policy.type=act", f"--policy.chunk_size={chunk}", f"--policy.n_action_steps={chunk}",
+                "--policy.pretrained_backbone_weights=null"]
     # (policy type, options, data, bf16 autocast). The demo turns autocast on where the CPU multiplies bf16
     # natively (examples/demo.sh, DEMO_AMP=auto); those rows are measured against the bf16 matmul rate.
     configs = {

@@ -23,8 +23,9 @@ BATCH=${DEMO_BATCH:-16}
 WORKERS=${DEMO_WORKERS:-2}
 # A checkpoint every SAVE_FREQ steps: benchmarks/learning_curve.py --train-dir reads the curve off them.
 SAVE_FREQ=${DEMO_SAVE_FREQ:-500}
-# bfloat16 autocast on a GPU. On a CPU it is off by default: even with AMX, LeRobot's training loop ran
-# slower under autocast here (updt_s 0.33 vs 0.28 s per batch of 16 on 2 cores); DEMO_AMP=true turns it on.
+# bfloat16 autocast on a GPU. On a CPU it is off by default: with AMX, LeRobot's training loop was no
+# faster under autocast here (updt_s 0.33 vs 0.27-0.34 s per batch of 16 on 2 cores, separate runs), and
+# the settings that learn were measured in float32; DEMO_AMP=true turns it on.
 AMP=${DEMO_AMP:-auto}
 if [ "$AMP" = auto ]; then
   if [ "${DEMO_DEVICE:-cpu}" != cpu ]; then AMP=true; else AMP=false; fi
