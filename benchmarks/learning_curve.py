@@ -67,6 +67,11 @@ def demo_train_args() -> list[str]:
             if ln.strip().startswith(keep) and not ln.strip().startswith("--policy.push_to_hub")]
 
 
+def train_config(train_dir: Path) -> dict:
+    """The TrainPipelineConfig lerobot-train saved with its last checkpoint."""
+    return json.loads((train_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json").read_text())
+
+
 def val_l1(ckpt: Path, root: Path, repo_id: str) -> float:
     """Mean action L1 (normalised units, as the training loss) on every window of a held-out dataset."""
     import torch
@@ -134,9 +139,11 @@ def main(argv: list[str] | None = None) -> int:
     demos = a.demos or int(eps[0] if a.env_type == "robosuite" else eps[-1])
     steps = a.steps or int((re.findall(r"STEPS=\$\{DEMO_STEPS:-(\d+)\}", demo) or ["3000"])[0])
     if a.train_dir is not None:  # what that run really used
-        train_cfg = json.loads((a.train_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json").read_text())
-        steps = int(train_cfg["steps"])
-        info = Path(train_cfg["dataset"]["root"]) / "meta" / "info.json"
+        if not (a.train_dir / "checkpoints" / "last").exists():
+            raise SystemExit(f"{a.train_dir} has no checkpoints/last: pass a lerobot-train --output_dir that finished")
+        run_cfg = train_config(a.train_dir)
+        steps = int(run_cfg["steps"])
+        info = Path(run_cfg["dataset"]["root"]) / "meta" / "info.json"
         demos = json.loads(info.read_text())["total_episodes"] if info.is_file() else demos
     every = a.every or max(1, steps // 6)
 
@@ -146,22 +153,21 @@ def main(argv: list[str] | None = None) -> int:
     record(a, val, f"local/lc_{tag}_val", a.val_episodes, seed=50000)
     train_dir = a.train_dir or work / "train"
     train_log = train_dir.with_suffix(".log") if a.train_dir else work / "train.log"
-    t0 = time.perf_counter()
+    train_s = None  # only measured when this script trains
     if a.train_dir is None and not (train_dir / "checkpoints" / "last").exists():
         record(a, data, f"local/lc_{tag}", demos, seed=0)
         cmd = [str(BIN / "lerobot-train"), *demo_train_args(), *a.train_args.split(), f"--dataset.repo_id=local/lc_{tag}",
                f"--dataset.root={data}", f"--steps={steps}", f"--save_freq={every}", "--log_freq=50",
                "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
                f"--output_dir={train_dir}", "--job_name=learning_curve"]
-        log = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+        t0 = time.perf_counter()
+        # LeRobot logs to stderr: keep both streams, as examples/demo.sh does.
+        log = subprocess.run(cmd, check=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True).stdout
+        train_s = time.perf_counter() - t0
         train_log.write_text(log)
-    if not (train_dir / "checkpoints").is_dir():
-        raise SystemExit(f"{train_dir} has no checkpoints/ folder: pass a lerobot-train --output_dir that finished")
-    train_s = time.perf_counter() - t0
     log = train_log.read_text() if train_log.exists() else ""
     # LeRobot prints steps rounded ("step:1K"), so number the log windows: one every log_freq steps.
-    log_freq = json.loads((train_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json")
-                          .read_text()).get("log_freq", 100) if (train_dir / "checkpoints" / "last").exists() else 100
+    log_freq = int(train_config(train_dir).get("log_freq", 100))
     train_l1 = [((i + 1) * log_freq, float(m.group(1)))
                 for i, m in enumerate(re.finditer(r"step:\S+ .*?l1_loss:([\d.]+)", log))]
 
