@@ -20,6 +20,7 @@ Writes ``results/learning_curve.json`` and ``results/learning_curve.png``.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -98,16 +99,27 @@ def val_l1(ckpt: Path, root: Path, repo_id: str) -> float:
     return total / n
 
 
+def weights_digest(ckpt: Path) -> str:
+    """sha256 of a checkpoint's weights file."""
+    h = hashlib.sha256()
+    with open(ckpt / "model.safetensors", "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def success(ckpt: Path, a, out: Path) -> dict:
     cmd = [str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", *env_args(a), f"--eval.n_episodes={a.episodes}",
            f"--eval.batch_size={min(10, a.episodes)}", "--policy.device=cpu", f"--output_dir={out}",
            f"--seed={a.seed}"]
     done = out / "eval_info.json"
-    stamp = out / "command.json"  # a rerun reuses an evaluation made by the same command
-    if not (done.is_file() and stamp.is_file() and json.loads(stamp.read_text()) == cmd):
+    # A rerun reuses an evaluation made by the same command on the same weights (a retrained run writes
+    # new weights to the same checkpoint paths).
+    stamp, key = out / "command.json", {"command": cmd, "weights_sha256": weights_digest(ckpt)}
+    if not (done.is_file() and stamp.is_file() and json.loads(stamp.read_text()) == key):
         shutil.rmtree(out, ignore_errors=True)
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        stamp.write_text(json.dumps(cmd))
+        stamp.write_text(json.dumps(key))
     info = json.loads(done.read_text())
     overall = info.get("overall", info.get("aggregated", {}))
     n = int(overall.get("n_episodes", a.episodes))
@@ -134,10 +146,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=REPO / "results" / "learning_curve.json")
     a = ap.parse_args(argv)
     demo = (REPO / "examples" / "demo.sh").read_text()
-    # examples/demo.sh: `if [ robosuite ]; then EPISODES=${DEMO_EPISODES:-200}; else EPISODES=...:-500}; fi`
+    # examples/demo.sh: `if [ robosuite ]; then EPISODES=${DEMO_EPISODES:-200}; else EPISODES=...:-800}; fi`,
+    # and the same for STEPS: the first default is robosuite's, the last ManiSkill's.
     eps = re.findall(r"EPISODES=\$\{DEMO_EPISODES:-(\d+)\}", demo) or ["500"]
-    demos = a.demos or int(eps[0] if a.env_type == "robosuite" else eps[-1])
-    steps = a.steps or int((re.findall(r"STEPS=\$\{DEMO_STEPS:-(\d+)\}", demo) or ["3000"])[0])
+    demo_steps = re.findall(r"STEPS=\$\{DEMO_STEPS:-(\d+)\}", demo) or ["3000"]
+    pick = 0 if a.env_type == "robosuite" else -1
+    demos = a.demos or int(eps[pick])
+    steps = a.steps or int(demo_steps[pick])
     if a.train_dir is not None:  # what that run really used
         if not (a.train_dir / "checkpoints" / "last").exists():
             raise SystemExit(f"{a.train_dir} has no checkpoints/last: pass a lerobot-train --output_dir that finished")

@@ -4,7 +4,8 @@ Measured in one run, on the CPU (or ``--device cuda``):
 
 1. **The machine's matmul rate**: fp32 GEMMs (4096^2 and the shapes of the decoder's layers at the demo
    size), with the same thread count as the training runs, and bf16 (AMX / tensor cores): the demo
-   trains under bf16 autocast where the CPU has it, and those rows are compared with the bf16 rate.
+   trains in float32 on a CPU and under bf16 autocast on a GPU; autocast rows (added on a GPU and on a
+   CPU with native bf16) are compared with the bf16 rate.
 2. **Bare model step** (forward + backward + grad clip + AdamW, no data loading) of ``icrt_histat`` at the
    demo's settings (``configs/icrt_histat_cpu.args`` + the model options of ``examples/demo.sh``), with
    state observations and with one 64x64 camera, on batches made by the real pre-processor from a recorded
@@ -237,8 +238,9 @@ def main(argv: list[str] | None = None) -> int:
     # No ImageNet weights for ACT's ResNet: they would be downloaded, and nothing is fetched here.
     act_args = ["--policy.type=act", f"--policy.chunk_size={chunk}", f"--policy.n_action_steps={chunk}",
                 "--policy.pretrained_backbone_weights=null"]
-    # (policy type, options, data, bf16 autocast). The demo turns autocast on where the CPU multiplies bf16
-    # natively (examples/demo.sh, DEMO_AMP=auto); those rows are measured against the bf16 matmul rate.
+    # (policy type, options, data, bf16 autocast). The demo trains in float32 on a CPU and under bf16
+    # autocast on a GPU (examples/demo.sh, DEMO_AMP=auto); autocast rows are measured against the bf16
+    # matmul rate, and added on a CPU that multiplies bf16 natively.
     configs = {
         "icrt_histat, state": ("icrt_histat", policy_args, state, False),
         "icrt_histat, 64x64 camera": ("icrt_histat", policy_args, camera, False),
@@ -246,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
         "LeRobot ACT, 64x64 camera": ("act", act_args, camera, False),
     }
     if args.device != "cpu" or native_bf16():
-        configs["icrt_histat, state, bf16 autocast (demo)"] = ("icrt_histat", policy_args, state, True)
+        configs["icrt_histat, state, bf16 autocast"] = ("icrt_histat", policy_args, state, True)
         configs["LeRobot ACT, state, bf16 autocast"] = ("act", act_args, state, True)
     info = {"cpu": cpu_model(platform.processor() or "unknown"), "cores": os.cpu_count(), "threads": args.threads,
             "torch": torch.__version__, "device": args.device, "load_average_start": list(os.getloadavg())}
@@ -282,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
         del policy
 
     info["load_average_end"] = list(os.getloadavg())
-    demo_row = rows.get("icrt_histat, state, bf16 autocast (demo)", rows["icrt_histat, state"])
+    demo_row = rows["icrt_histat, state"] if args.device == "cpu" else rows["icrt_histat, state, bf16 autocast"]
     result = {"machine": info, "command": " ".join(["benchmarks/train_throughput.py", *(argv or sys.argv[1:])]),
               "batch_size": bs, "demo_policy_args": policy_args, "matmul_rate_gflops": rates,
               "baseline_samples_per_s": args.baseline_samples_per_s, "runs": rows,

@@ -10,10 +10,10 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.configs.types import FeatureType
-from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
 from lerobot_histat.policies.config_utils import default_tokenizer, invalid_config
+from lerobot_histat.policies.optim import FusedAdamWConfig
 from lerobot_histat.tokenizers.base import TokenizerConfig
 
 logger = logging.getLogger(__name__)
@@ -63,7 +63,14 @@ class ICRTHistatConfig(PreTrainedConfig):
             also with ``n_action_steps > 1``. ICRT weights newer predictions more (``exp(0.05 i)`` over its
             queue, oldest first), which is ``coeff = -0.05`` here.
         d_model, n_layers, n_heads, dropout: decoder size (CPU-friendly default; paper scale is
-            768 / 12 / 12).
+            768 / 12 / 12). Dropout 0: it scored like 0.1 on PickCube (66 vs 59-69 of 100 new episodes at
+            200 demos; 0.2 vs 0.1 at 500: 90 vs 88, ``results/learning_debug.md``), and a CPU step
+            without it is about 9% faster.
+        optimizer_lr, use_scheduler: AdamW (fused kernel) at 3e-4, cosine-decayed to 3e-5 over the run
+            after a short warm-up (LeRobot scales ``scheduler_warmup_steps``/``scheduler_decay_steps`` down
+            to ``--steps`` when the run is shorter than ``scheduler_decay_steps``, default 100k). On 500
+            PickCube demonstrations, 3000 steps: 170/200 new episodes, against 164/200 at a constant 3e-4
+            and 162/200 at a constant 1e-4 (the previous default; ``results/learning_debug.md``).
         max_seq_len: longest token sequence (2 tokens per step); configs whose
             ``2 * (max_prompt_steps + n_query_steps)`` does not fit are refused.
         tokenizer: action tokenizer config (``--policy.tokenizer.type=histat|lipvq|vq|lfq|fast|bin|mlp``);
@@ -113,7 +120,7 @@ class ICRTHistatConfig(PreTrainedConfig):
     n_layers: int = 4
     n_heads: int = 4
     ffn_hidden: int | None = None
-    dropout: float = 0.1
+    dropout: float = 0.0
     max_seq_len: int = 256
 
     # Observation encoder.
@@ -155,12 +162,12 @@ class ICRTHistatConfig(PreTrainedConfig):
     temporal_ensemble_coeff: float | None = -0.05
 
     # Training preset.
-    optimizer_lr: float = 1e-4
+    optimizer_lr: float = 3e-4
     optimizer_weight_decay: float = 1e-4
     optimizer_grad_clip_norm: float = 10.0
     scheduler_warmup_steps: int = 500
     scheduler_decay_steps: int | None = None
-    use_scheduler: bool = False
+    use_scheduler: bool = True
 
     def __post_init__(self):
         super().__post_init__()
@@ -196,16 +203,16 @@ class ICRTHistatConfig(PreTrainedConfig):
             self.detach_action_tokens = False
 
     # -- LeRobot hooks ------------------------------------------------------------------------------
-    def get_optimizer_preset(self) -> AdamWConfig:
-        return AdamWConfig(
+    def get_optimizer_preset(self) -> FusedAdamWConfig:
+        return FusedAdamWConfig(
             lr=self.optimizer_lr,
             weight_decay=self.optimizer_weight_decay,
             grad_clip_norm=self.optimizer_grad_clip_norm,
         )
 
     def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig | None:
-        # Off by default (ICRT trains with a constant lr after warm-up is optional). The scheduler scales
-        # every param group's own lr, so the tokenizer group keeps its ratio to the policy lr.
+        # Cosine decay to a tenth of the peak (--policy.use_scheduler=false: a constant lr). The scheduler
+        # scales every param group's own lr, so the tokenizer group keeps its ratio to the policy lr.
         if not self.use_scheduler:
             return None
         return CosineDecayWithWarmupSchedulerConfig(

@@ -1,0 +1,40 @@
+"""AdamW in one fused kernel: LeRobot's ``AdamWConfig`` with ``fused=True``.
+
+LeRobot's ``adamw`` builds ``torch.optim.AdamW`` with PyTorch's default implementation, which on a CPU is a
+Python loop over parameters (about 10 elementwise calls each): 10% of an ``icrt_histat`` training step at the
+demo's size on 2 cores (``benchmarks/train_throughput.py``). ``fused=True`` does the same update in one
+kernel per parameter group; the arithmetic is AdamW's (tested against the loop to 1e-6).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from lerobot.optim import AdamWConfig, OptimizerConfig
+
+__all__ = ["FusedAdamWConfig"]
+
+# Devices whose parameters torch.optim.AdamW(fused=True) accepts.
+_FUSED_DEVICES = ("cpu", "cuda", "mps", "xpu")
+
+
+@OptimizerConfig.register_subclass("adamw_fused")
+@dataclass
+class FusedAdamWConfig(AdamWConfig):
+    fused: bool = True
+
+    def build(self, params) -> torch.optim.Optimizer:
+        kwargs = asdict(self)
+        kwargs.pop("grad_clip_norm")
+        fused = kwargs.pop("fused")
+        if fused and not _all_on_fused_devices(params):
+            fused = False  # e.g. a backend without the fused kernel: the default loop, same arithmetic
+        return torch.optim.AdamW(params, fused=fused or None, **kwargs)
+
+
+def _all_on_fused_devices(params) -> bool:
+    tensors = []
+    for p in params if not isinstance(params, dict) else params.values():
+        tensors.extend(p["params"] if isinstance(p, dict) else [p])
+    return all(t.device.type in _FUSED_DEVICES and t.is_floating_point() for t in tensors)
