@@ -37,5 +37,7 @@ def test_fused_adamw_is_a_registered_choice_and_the_icrt_preset():
     assert OptimizerConfig.get_choice_class("adamw_fused") is FusedAdamWConfig
     preset = ICRTHistatConfig().get_optimizer_preset()
     assert isinstance(preset, FusedAdamWConfig) and preset.fused
+    # a generator of parameters works (the device check must not use it up)
+    assert len(FusedAdamWConfig().build(p for p in [torch.nn.Parameter(torch.zeros(2))]).param_groups[0]["params"]) == 1
     # switched off: the default loop
     assert not FusedAdamWConfig(fused=False).build([torch.nn.Parameter(torch.zeros(2))]).defaults["fused"]

@@ -28,13 +28,19 @@ class FusedAdamWConfig(AdamWConfig):
         kwargs = asdict(self)
         kwargs.pop("grad_clip_norm")
         fused = kwargs.pop("fused")
+        # Generators (of parameters, or inside a group) would be used up by the device check.
+        params = [{**p, "params": _as_list(p["params"])} if isinstance(p, dict) else p for p in params]
         if fused and not _all_on_fused_devices(params):
             fused = False  # e.g. a backend without the fused kernel: the default loop, same arithmetic
         return torch.optim.AdamW(params, fused=fused or None, **kwargs)
 
 
+def _as_list(params) -> list:
+    return [params] if isinstance(params, torch.Tensor) else list(params)
+
+
 def _all_on_fused_devices(params) -> bool:
     tensors = []
-    for p in params if not isinstance(params, dict) else params.values():
+    for p in params:
         tensors.extend(p["params"] if isinstance(p, dict) else [p])
     return all(t.device.type in _FUSED_DEVICES and t.is_floating_point() for t in tensors)
