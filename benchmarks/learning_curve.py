@@ -146,8 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=REPO / "results" / "learning_curve.json")
     a = ap.parse_args(argv)
     demo = (REPO / "examples" / "demo.sh").read_text()
-    # examples/demo.sh: `if [ robosuite ]; then EPISODES=${DEMO_EPISODES:-200}; else EPISODES=...:-800}; fi`,
-    # and the same for STEPS: the first default is robosuite's, the last ManiSkill's.
+    # examples/demo.sh sets EPISODES and STEPS in `if [ robosuite ]; then ...; else ...; fi`: the first
+    # default of each is robosuite's, the last ManiSkill's.
     eps = re.findall(r"EPISODES=\$\{DEMO_EPISODES:-(\d+)\}", demo) or ["500"]
     demo_steps = re.findall(r"STEPS=\$\{DEMO_STEPS:-(\d+)\}", demo) or ["3000"]
     pick = 0 if a.env_type == "robosuite" else -1

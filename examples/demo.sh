@@ -8,18 +8,21 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 ENV_TYPE=${DEMO_ENV_TYPE:-maniskill}
-if [ "$ENV_TYPE" = robosuite ]; then
-  TASK=${DEMO_TASK:-Lift}
-  ROBOT=${DEMO_ROBOT:-UR5e}
-else
-  TASK=${DEMO_TASK:-PickCube-v1}
-  ROBOT=${DEMO_ROBOT:-}
-fi
 # Enough demonstrations to cover the task's variation (see results/learning_debug.md: 60 PickCube demos
 # are memorised; 500 reach 85% of new episodes, 800 90%). robosuite Lift episodes are about twice as long
 # as PickCube's. PickCube trains 2500 steps so that recording 800 demos still fits the 30-minute budget.
-if [ "$ENV_TYPE" = robosuite ]; then EPISODES=${DEMO_EPISODES:-200}; else EPISODES=${DEMO_EPISODES:-800}; fi
-if [ "$ENV_TYPE" = robosuite ]; then STEPS=${DEMO_STEPS:-3000}; else STEPS=${DEMO_STEPS:-2500}; fi
+# (benchmarks/learning_curve.py reads these defaults: robosuite's first, ManiSkill's second.)
+if [ "$ENV_TYPE" = robosuite ]; then
+  TASK=${DEMO_TASK:-Lift}
+  ROBOT=${DEMO_ROBOT:-UR5e}
+  EPISODES=${DEMO_EPISODES:-200}
+  STEPS=${DEMO_STEPS:-3000}
+else
+  TASK=${DEMO_TASK:-PickCube-v1}
+  ROBOT=${DEMO_ROBOT:-}
+  EPISODES=${DEMO_EPISODES:-800}
+  STEPS=${DEMO_STEPS:-2500}
+fi
 BATCH=${DEMO_BATCH:-16}
 WORKERS=${DEMO_WORKERS:-2}
 # A checkpoint every SAVE_FREQ steps: benchmarks/learning_curve.py --train-dir reads the curve off them.

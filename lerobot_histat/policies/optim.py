@@ -1,9 +1,10 @@
 """AdamW in one fused kernel: LeRobot's ``AdamWConfig`` with ``fused=True``.
 
 LeRobot's ``adamw`` builds ``torch.optim.AdamW`` with PyTorch's default implementation, which on a CPU is a
-Python loop over parameters (about 10 elementwise calls each): 10% of an ``icrt_histat`` training step at the
-demo's size on 2 cores (``benchmarks/train_throughput.py``). ``fused=True`` does the same update in one
-kernel per parameter group; the arithmetic is AdamW's (tested against the loop to 1e-6).
+Python loop over parameters (about 10 elementwise calls each): about 10% of an ``icrt_histat`` training step
+at the demo's size on 2 cores by ``torch.profiler``, and the fused kernel took the step to 0.95x in an
+interleaved A/B (``results/BENCHMARKS.md``). ``fused=True`` does the same update in one kernel per
+parameter group; the arithmetic is AdamW's (tested against the loop to 1e-6).
 """
 
 from __future__ import annotations
@@ -28,19 +29,13 @@ class FusedAdamWConfig(AdamWConfig):
         kwargs = asdict(self)
         kwargs.pop("grad_clip_norm")
         fused = kwargs.pop("fused")
-        # Generators (of parameters, or inside a group) would be used up by the device check.
-        params = [{**p, "params": _as_list(p["params"])} if isinstance(p, dict) else p for p in params]
-        if fused and not _all_on_fused_devices(params):
+        # Lists, not generators (a first pass would use them up); a group's params may be one tensor.
+        params = [{**p, "params": _as_list(p["params"])} if isinstance(p, dict) else p for p in _as_list(params)]
+        tensors = [t for p in params for t in (p["params"] if isinstance(p, dict) else [p])]
+        if fused and not all(t.device.type in _FUSED_DEVICES and t.is_floating_point() for t in tensors):
             fused = False  # e.g. a backend without the fused kernel: the default loop, same arithmetic
         return torch.optim.AdamW(params, fused=fused or None, **kwargs)
 
 
 def _as_list(params) -> list:
     return [params] if isinstance(params, torch.Tensor) else list(params)
-
-
-def _all_on_fused_devices(params) -> bool:
-    tensors = []
-    for p in params:
-        tensors.extend(p["params"] if isinstance(p, dict) else [p])
-    return all(t.device.type in _FUSED_DEVICES and t.is_floating_point() for t in tensors)
