@@ -14,9 +14,6 @@ piece                                  what it relies on (used by)
                                        (recorder checkpoints, ``datasets/recording/writer.py``)
 :func:`video_decoder_cache`            ``lerobot.datasets.video_utils._default_decoder_cache``
                                        (cleared after compaction, ``recording/compaction.py``)
-:func:`fix_aggregated_file_indices`    the ``meta/episodes/{chunk,file}_index`` columns that
-                                       lerobot 0.6.1's ``aggregate_datasets`` copies unchanged
-                                       (``recording/compaction.py``)
 :data:`EVAL_STEP_LIMIT_ATTRIBUTE`      ``lerobot-eval``'s rollout reads ``env._max_episode_steps``
                                        from each env (our env types set it, ``envs/base.py``)
 =====================================  ==========================================================
@@ -185,30 +182,3 @@ def video_decoder_cache():
     return cache
 
 
-# -- aggregate_datasets' episode file indices ---------------------------------------------------------
-EPISODE_FILE_INDEX_COLUMNS = ("meta/episodes/chunk_index", "meta/episodes/file_index")
-
-
-def fix_aggregated_file_indices(root: Path) -> None:
-    """Make the ``meta/episodes/{chunk,file}_index`` columns name the file each row is in.
-
-    lerobot 0.6.1's ``aggregate_datasets`` copies these two columns from the source unchanged, so after
-    packing they point at files that do not exist, and a later aggregate (our next compaction) fails.
-    Rewriting them with the right values is harmless where LeRobot already got them right.
-    """
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    for path in sorted((Path(root) / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
-        values = {
-            EPISODE_FILE_INDEX_COLUMNS[0]: int(path.parent.name.removeprefix("chunk-")),
-            EPISODE_FILE_INDEX_COLUMNS[1]: int(path.stem.removeprefix("file-")),
-        }
-        table = pq.read_table(path)
-        for name, value in values.items():
-            i = table.schema.get_field_index(name)
-            if i < 0:
-                raise missing_internal_error(f"column {name!r} in the episode metadata ({path})")
-            column = pa.array([value] * table.num_rows, type=table.schema.field(name).type)
-            table = table.set_column(i, name, column)
-        pq.write_table(table, path)

@@ -11,8 +11,6 @@ import inspect
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
 
 from lerobot_histat import compat
@@ -149,41 +147,6 @@ def test_video_decoder_cache_is_the_one_lerobot_decodes_through(tmp_path):
     assert cache.size() >= 1, "LeRobot no longer decodes through video_utils._default_decoder_cache"
     cache.clear()
     assert cache.size() == 0
-
-
-# -- fix_aggregated_file_indices ---------------------------------------------------------------------------
-def _episode_file_indices(root: Path) -> list[tuple[tuple[int, int], tuple[int, int]]]:
-    """(the file a row is in, the file its meta/episodes/{chunk,file}_index name) for every row."""
-    rows = []
-    for path in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
-        here = (int(path.parent.name.removeprefix("chunk-")), int(path.stem.removeprefix("file-")))
-        table = pq.read_table(path, columns=list(compat.EPISODE_FILE_INDEX_COLUMNS)).to_pydict()
-        rows += [(here, named) for named in zip(*table.values())]
-    return rows
-
-
-def test_aggregated_file_indices_name_the_files_and_a_second_aggregate_works(tmp_path):
-    from lerobot.datasets.aggregate import aggregate_datasets
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    root = _write_dataset(tmp_path / "ds", n_episodes=3)
-    packed = tmp_path / "packed"
-    aggregate_datasets(["local/compat"], "local/compat", roots=[root], aggr_root=packed)
-    compat.fix_aggregated_file_indices(packed)
-    rows = _episode_file_indices(packed)
-    assert len(rows) == 3 and all(here == named for here, named in rows)
-    again = tmp_path / "again"
-    aggregate_datasets(["local/compat"], "local/compat", roots=[packed], aggr_root=again)
-    ds = LeRobotDataset("local/compat", root=again)
-    assert ds.num_episodes == 3 and len(ds) == 12
-
-
-def test_fix_aggregated_file_indices_refuses_metadata_without_the_columns(tmp_path):
-    path = tmp_path / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
-    path.parent.mkdir(parents=True)
-    pq.write_table(pa.table({"episode_index": [0]}), path)
-    with pytest.raises(compat.LeRobotCompatError, match="column 'meta/episodes/chunk_index'"):
-        compat.fix_aggregated_file_indices(tmp_path)
 
 
 # -- EVAL_STEP_LIMIT_ATTRIBUTE -----------------------------------------------------------------------------

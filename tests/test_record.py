@@ -409,7 +409,7 @@ def test_compaction_keeps_values_and_survives_interruption(tmp_path):
     frames = [before[i]["observation.images.cam0"].numpy() for i in (0, len(before) - 1)]
     sidecar = (root / rec.SIDECAR).read_text()
 
-    assert rec.compact_dataset(root, "local/fake")
+    assert rec.compact_dataset(root)
     assert rec.data_file_count(root) == 1
     assert len(list((root / "videos" / "observation.images.cam0").glob("*/*.mp4"))) == 1
     after = load(root)
@@ -419,7 +419,7 @@ def test_compaction_keeps_values_and_survives_interruption(tmp_path):
     for i, f in zip((0, len(after) - 1), frames):
         np.testing.assert_allclose(after[i]["observation.images.cam0"].numpy(), f, atol=1e-6)
     assert (root / rec.SIDECAR).read_text() == sidecar
-    assert not rec.compact_dataset(root, "local/fake"), "nothing left to compact"
+    assert not rec.compact_dataset(root), "nothing left to compact"
 
     # A compaction killed between its two renames: the next run puts the dataset back and goes on.
     tmp, old = rec.compaction_paths(root)
@@ -430,6 +430,94 @@ def test_compaction_keeps_values_and_survives_interruption(tmp_path):
                                           env_observation_width=64), expert_factory=fake_expert_factory)
     assert [r.total for r in reports] == [4, 4] and not old.exists() and not tmp.exists()
     assert load(root).num_episodes == 8 and rec.data_file_count(root) == 1
+
+
+def _unpacked(root: Path, num_episodes: int, use_videos: bool, camera: bool | None = None) -> Path:
+    camera = use_videos if camera is None else camera
+    cfg = make_cfg(root, num_episodes=num_episodes, extra_tasks=["Push-v0"], compact=False, use_videos=use_videos,
+                   env_obs_type="pixels_agent_pos" if camera else "state", env_observation_height=64,
+                   env_observation_width=64)
+    rec.record_dataset(cfg, expert_factory=fake_expert_factory)
+    assert rec.data_file_count(root) == 2 * num_episodes
+    return root
+
+
+@pytest.mark.parametrize("use_videos", [True, False], ids=["camera as video", "camera as parquet images"])
+def test_packing_matches_lerobot_aggregate_datasets(tmp_path, use_videos):
+    """Our packer writes what LeRobot's aggregate_datasets writes: the same frames, episodes and video clips."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    from lerobot_histat.datasets.recording.packing import check_packed, pack_dataset
+
+    src = _unpacked(tmp_path / "src", 3, use_videos=use_videos, camera=True)
+    theirs, ours = tmp_path / "theirs", tmp_path / "ours"
+    aggregate_datasets(["local/fake"], "local/fake", roots=[src], aggr_root=theirs)
+    pack_dataset(src, ours)
+    check_packed(ours)
+    a, b = load(theirs), load(ours)
+    assert (len(a), a.num_episodes) == (len(b), b.num_episodes) == (len(load(src)), 6)
+    for c in a.hf_dataset.column_names:
+        if a.features[c]["dtype"] != "image":  # images: compared decoded, below
+            np.testing.assert_array_equal(np.asarray(b.hf_dataset[c]), np.asarray(a.hf_dataset[c]), err_msg=c)
+    for c in a.meta.episodes.column_names:
+        if not c.startswith("meta/episodes/"):  # which metadata file a row sits in: not compared
+            assert b.meta.episodes[c] == a.meta.episodes[c], c
+    mp4s = [len(list((d / "videos").rglob("*.mp4"))) for d in (ours, theirs)]
+    assert mp4s == [int(use_videos)] * 2
+    for i in (0, len(a) // 2, len(a) - 1):  # frames decoded from the packed video at the new offsets
+        np.testing.assert_allclose(b[i]["observation.images.cam0"].numpy(), a[i]["observation.images.cam0"].numpy(),
+                                   atol=1e-6)
+
+
+def test_packing_writes_each_file_once_whatever_the_number_of_episodes(tmp_path, monkeypatch):
+    """The bug: compaction through aggregate_datasets rewrote the growing packed file once per source file
+    (O(N^2): 322 s of the 800-episode demo recording). Now the files written do not grow with N."""
+    import pyarrow.parquet as pq
+
+    from lerobot_histat.datasets.recording.packing import pack_dataset
+
+    opened = []
+    real = pq.ParquetWriter.__init__
+
+    def counting(self, where, *args, **kwargs):
+        opened.append(str(where))
+        real(self, where, *args, **kwargs)
+
+    writes = {}
+    for n in (2, 6):
+        src = _unpacked(tmp_path / f"src{n}", n, use_videos=False)
+        opened.clear()
+        monkeypatch.setattr(pq.ParquetWriter, "__init__", counting)
+        assert rec.compact_dataset(src)
+        monkeypatch.setattr(pq.ParquetWriter, "__init__", real)
+        writes[n] = sorted(Path(p).relative_to(src.parent / f".{src.name}.compacting").as_posix() for p in opened)
+        assert load(src).num_episodes == 2 * n and rec.data_file_count(src) == 1
+    assert writes[2] == writes[6] == ["data/chunk-000/file-000.parquet", "meta/episodes/chunk-000/file-000.parquet"]
+    with pytest.raises(FileExistsError, match="new folder"):
+        pack_dataset(tmp_path / "src2", tmp_path / "src6")
+
+
+def test_compaction_refuses_inconsistent_files_and_keeps_the_original(tmp_path, monkeypatch):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from lerobot_histat.datasets.recording import packing
+
+    src = _unpacked(tmp_path / "src", 2, use_videos=False)
+    digest = tree_digest(src)
+    real = packing._pack_data
+
+    def dropping_a_frame(root, out, info, episodes):
+        episodes = real(root, out, info, episodes)
+        path = out / "data" / "chunk-000" / "file-000.parquet"
+        table = pq.read_table(path)
+        pq.write_table(pa.concat_tables([table.slice(0, 3), table.slice(4)]), path)
+        return episodes
+
+    monkeypatch.setattr(packing, "_pack_data", dropping_a_frame)
+    with pytest.raises(RuntimeError, match="original is kept unchanged.*frame indices"):
+        rec.compact_dataset(src)
+    assert tree_digest(src) == digest and not rec.compaction_paths(src)[0].exists()
 
 
 def _record_real(tmp_path, env_type: str, **env_kw):

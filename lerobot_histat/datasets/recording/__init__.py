@@ -22,8 +22,9 @@ Behaviour worth knowing:
   counters in ``info.json`` that ran ahead) are repaired; the files set aside go to
   ``<root>/.interrupted/`` (nothing is deleted). While recording, each episode therefore lives in its
   own parquet/mp4 files; when a run completes every task, they are packed into LeRobot's usual large
-  files with ``aggregate_datasets`` (built in a copy beside the root, swapped in by two renames;
-  ``--compact=false`` skips it). ``--checkpoint_every=N`` trades durability for fewer checkpoints.
+  files by ``packing.py`` (each file read and written once; built in a copy beside the root, checked,
+  swapped in by two renames; ``--compact=false`` skips it). ``--checkpoint_every=N`` trades
+  durability for fewer checkpoints.
 * Seeds: attempt ``a`` of a task resets the env with ``seed + a`` and seeds the expert's rng with it;
   attempts are counted in ``<root>/meta/histat_recording.json`` (written before each attempt), so a
   resumed run never repeats a seed.
@@ -42,7 +43,8 @@ One module per job:
 ``task_recorder.py``   one task's env + expert: per-task env configs, rollouts into frames
 ``writer.py``          the LeRobotDataset being written, checkpointed (finalize + resume) for durability
 ``repair.py``          repairing what an interrupted recording left behind
-``compaction.py``      packing one-file-per-episode checkpoints into large files, crash-safe
+``packing.py``         writing a dataset's one-file-per-episode checkpoints as few large files, one pass
+``compaction.py``      doing that to the root in place, checked and crash-safe
 ``recorder.py``        :func:`record_dataset`: all of the above, task by task
 ``cli.py``             the command line (``lerobot-histat-record``)
 =====================  ==================================================================================

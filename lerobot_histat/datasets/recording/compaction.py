@@ -1,9 +1,9 @@
 """Packing the one-file-per-episode checkpoints of a recording into LeRobot's usual large files.
 
 Reading a dataset of many small files is slow, so a run that completes every task rewrites the root with
-LeRobot's ``aggregate_datasets``: in a copy beside the root, checked, then swapped in by two renames. An
-interruption at any point leaves the original or the compacted dataset; :func:`recover_compaction`
-sorts it out on the next run.
+:func:`~lerobot_histat.datasets.recording.packing.pack_dataset` (LeRobot's layout, in linear time): in a
+copy beside the root, checked, then swapped in by two renames. An interruption at any point leaves the
+original or the compacted dataset; :func:`recover_compaction` sorts it out on the next run.
 """
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ import shutil
 from pathlib import Path
 
 from lerobot_histat import compat
-from lerobot_histat.datasets.recording.dataset_root import INTERRUPTED_DIR, SIDECAR, data_file_count
+from lerobot_histat.datasets.recording.dataset_root import data_file_count
+from lerobot_histat.datasets.recording.packing import check_packed, pack_dataset
 
 logger = logging.getLogger(__name__)
 
@@ -39,16 +40,13 @@ def recover_compaction(root: Path) -> None:
         shutil.rmtree(tmp)  # an unfinished copy; the original was never touched
 
 
-def compact_dataset(root: Path, repo_id: str) -> bool:
-    """Rewrite the dataset at ``root`` with LeRobot's ``aggregate_datasets`` into few large files.
+def compact_dataset(root: Path) -> bool:
+    """Rewrite the dataset at ``root`` into few large files (:func:`pack_dataset`).
 
-    The copy is built beside ``root``, checked (episode/frame/task counts), then swapped in with two
+    The copy is built beside ``root``, checked (:func:`check_packed`), then swapped in with two
     renames; an interruption at any point leaves either the original or the compacted dataset, which
     :func:`recover_compaction` sorts out on the next run. Returns False when there was nothing to do.
     """
-    from lerobot.datasets.aggregate import aggregate_datasets
-    from lerobot.datasets.io_utils import load_info
-
     if data_file_count(root) <= 1:
         return False
     # Resolved before anything changes: the cache must be cleared after the swap (see below).
@@ -57,23 +55,13 @@ def compact_dataset(root: Path, repo_id: str) -> bool:
     tmp, old = compaction_paths(root)
     logger.info("compacting %s (%d data files)", root, data_file_count(root))
     try:
-        aggregate_datasets([repo_id], repo_id, roots=[root], aggr_root=tmp)
-        compat.fix_aggregated_file_indices(tmp)
-    except BaseException:
+        pack_dataset(root, tmp)
+        check_packed(tmp)
+    except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)  # the original was never touched
+        if isinstance(e, RuntimeError):
+            raise RuntimeError(f"compaction of {root} failed, the original is kept unchanged: {e}") from e
         raise
-    a, b = load_info(root), load_info(tmp)
-    if (a.total_episodes, a.total_frames, a.total_tasks) != (b.total_episodes, b.total_frames, b.total_tasks):
-        shutil.rmtree(tmp)
-        raise RuntimeError(
-            f"compaction of {root} changed the counts ({a.total_episodes}/{a.total_frames}/{a.total_tasks} -> "
-            f"{b.total_episodes}/{b.total_frames}/{b.total_tasks}); the original is kept unchanged"
-        )
-    for extra in (SIDECAR, INTERRUPTED_DIR):  # our own files travel with the dataset
-        if (root / extra).exists():
-            dest = tmp / extra
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            (shutil.copytree if (root / extra).is_dir() else shutil.copy2)(root / extra, dest)
     os.replace(root, old)
     os.replace(tmp, root)
     shutil.rmtree(old)

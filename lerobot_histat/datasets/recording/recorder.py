@@ -64,7 +64,7 @@ def record_dataset(cfg: RecordConfig, expert_factory: ExpertFactory | None = Non
         for rec in recorders:
             rec.close()
     if cfg.compact and all(r.total >= cfg.num_episodes for r in reports):
-        compact_dataset(root, cfg.repo_id)
+        compact_dataset(root)
     return reports
 
 
