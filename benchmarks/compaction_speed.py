@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import platform
 import shutil
 import sys
 import tempfile
@@ -29,7 +31,6 @@ REPO = Path(__file__).resolve().parents[1]
 def unpack(src: Path, dst: Path, n: int) -> None:
     """The first ``n`` episodes of the packed dataset ``src``, one data and one metadata file per episode."""
     import pyarrow as pa
-    import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
     info = json.loads((src / "meta" / "info.json").read_text())
@@ -40,15 +41,17 @@ def unpack(src: Path, dst: Path, n: int) -> None:
     if episodes.num_rows < n:
         raise SystemExit(f"{src} has {episodes.num_rows} episodes, fewer than the {n} asked for")
     data = pa.concat_tables([pq.read_table(p) for p in sorted((src / "data").glob("*/*.parquet"))])
+    data = data.sort_by("index")  # row i is frame i: an episode is the slice its metadata names
     shutil.copytree(src / "meta", dst / "meta", ignore=shutil.ignore_patterns("episodes"))
     chunks = info["chunks_size"]
     for i in range(n):
         chunk, file = divmod(i, chunks)
-        rows = data.filter(pc.equal(data.column("episode_index"), i))
+        row = episodes.slice(i, 1)
+        start, stop = row.column("dataset_from_index")[0].as_py(), row.column("dataset_to_index")[0].as_py()
+        rows = data.slice(start, stop - start)
         path = dst / info["data_path"].format(chunk_index=chunk, file_index=file)
         path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(rows, path)
-        row = episodes.slice(i, 1)
         for name, value in (("data/chunk_index", chunk), ("data/file_index", file),
                             ("meta/episodes/chunk_index", chunk), ("meta/episodes/file_index", file)):
             j = row.schema.get_field_index(name)
@@ -96,9 +99,7 @@ def main(argv: list[str] | None = None) -> int:
             for d in (src, ours_dir, theirs_dir):
                 shutil.rmtree(d)
 
-    import platform
-
-    machine = f"{cpu_model(platform.processor() or 'unknown')}, {__import__('os').cpu_count()} cores"
+    machine = f"{cpu_model(platform.processor() or 'unknown')}, {os.cpu_count()} cores"
     lines = [f"Packing one-file-per-episode recordings of `{root}` (`benchmarks/compaction_speed.py`), {machine}:",
              "", "| episodes | ours (pack + check) | LeRobot aggregate_datasets | aggregate / ours |",
              "|---|---|---|---|"]

@@ -23,9 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-EPISODES_DIR = "meta/episodes"
-DEFAULT_EPISODES_PATH = EPISODES_DIR + "/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-META_FILE_SIZE_IN_MB = 100  # LeRobot's limit for its episode-metadata files
+EPISODES_DIR = "meta/episodes"  # LeRobot's (lerobot.datasets.utils), kept here to spare its import
 
 
 def _groups(sizes_mb: list[float], max_mb: float) -> list[list[int]]:
@@ -46,6 +44,16 @@ def _groups(sizes_mb: list[float], max_mb: float) -> list[list[int]]:
 def _destinations(n: int, chunks_size: int) -> list[tuple[int, int]]:
     """(chunk, file) of the first ``n`` destination files, ``chunks_size`` files per chunk."""
     return [(i // chunks_size, i % chunks_size) for i in range(n)]
+
+
+def _plan(sizes_mb: list[float], max_mb: float, chunks_size: int, source_of_episode: np.ndarray):
+    """The sources of each destination file, that file's (chunk, file), and each episode's (chunk, file)."""
+    groups = _groups(sizes_mb, max_mb)
+    dests = _destinations(len(groups), chunks_size)
+    dest_of_source = np.empty(len(sizes_mb), dtype=np.int64)
+    for g, group in enumerate(groups):
+        dest_of_source[group] = g
+    return groups, dests, np.array(dests, dtype=np.int64)[dest_of_source[source_of_episode]]
 
 
 def _read_episodes(root: Path):
@@ -79,17 +87,21 @@ def _source_files(episodes, chunk_col: str, file_col: str) -> tuple[list[tuple[i
     return list(order), np.array([order[p] for p in pairs], dtype=np.int64)
 
 
+def _point_to(episodes, prefix: str, chunk_file: np.ndarray):
+    """Set the episodes' ``<prefix>chunk_index`` / ``<prefix>file_index`` columns to ``chunk_file`` (E, 2)."""
+    episodes = _set_column(episodes, prefix + "chunk_index", chunk_file[:, 0])
+    return _set_column(episodes, prefix + "file_index", chunk_file[:, 1])
+
+
 def _pack_data(root: Path, out: Path, info: dict, episodes):
     import pyarrow.parquet as pq
     from lerobot.datasets.io_utils import get_parquet_file_size_in_mb
 
     sources, source_of_episode = _source_files(episodes, "data/chunk_index", "data/file_index")
     paths = [root / info["data_path"].format(chunk_index=c, file_index=f) for c, f in sources]
-    groups = _groups([get_parquet_file_size_in_mb(p) for p in paths], info["data_files_size_in_mb"])
-    dests = _destinations(len(groups), info["chunks_size"])
-    dest_of_source = np.empty(len(sources), dtype=np.int64)
-    for g, (group, (chunk, file)) in enumerate(zip(groups, dests, strict=True)):
-        dest_of_source[group] = g
+    groups, dests, dest_of_episode = _plan([get_parquet_file_size_in_mb(p) for p in paths],
+                                           info["data_files_size_in_mb"], info["chunks_size"], source_of_episode)
+    for group, (chunk, file) in zip(groups, dests, strict=True):
         dst = out / info["data_path"].format(chunk_index=chunk, file_index=file)
         dst.parent.mkdir(parents=True, exist_ok=True)
         writer = None
@@ -104,9 +116,7 @@ def _pack_data(root: Path, out: Path, info: dict, episodes):
         finally:
             if writer is not None:
                 writer.close()
-    dest = np.array(dests, dtype=np.int64)[dest_of_source[source_of_episode]]
-    episodes = _set_column(episodes, "data/chunk_index", dest[:, 0])
-    return _set_column(episodes, "data/file_index", dest[:, 1])
+    return _point_to(episodes, "data/", dest_of_episode)
 
 
 def _pack_videos(root: Path, out: Path, info: dict, episodes, video_key: str):
@@ -116,12 +126,10 @@ def _pack_videos(root: Path, out: Path, info: dict, episodes, video_key: str):
     col = f"videos/{video_key}/"
     sources, source_of_episode = _source_files(episodes, col + "chunk_index", col + "file_index")
     paths = [root / info["video_path"].format(video_key=video_key, chunk_index=c, file_index=f) for c, f in sources]
-    groups = _groups([get_file_size_in_mb(p) for p in paths], info["video_files_size_in_mb"])
-    dests = _destinations(len(groups), info["chunks_size"])
-    dest_of_source = np.empty(len(sources), dtype=np.int64)
+    groups, dests, dest_of_episode = _plan([get_file_size_in_mb(p) for p in paths],
+                                           info["video_files_size_in_mb"], info["chunks_size"], source_of_episode)
     offset_of_source = np.zeros(len(sources))
-    for g, (group, (chunk, file)) in enumerate(zip(groups, dests, strict=True)):
-        dest_of_source[group] = g
+    for group, (chunk, file) in zip(groups, dests, strict=True):
         offset = 0.0
         for i in group:  # where each source's clip starts in the packed file (as aggregate_datasets counts)
             offset_of_source[i] = offset
@@ -132,10 +140,8 @@ def _pack_videos(root: Path, out: Path, info: dict, episodes, video_key: str):
             shutil.copy2(paths[group[0]], dst)
         else:
             concatenate_video_files([paths[i] for i in group], dst, compatibility_check=True)
-    dest = np.array(dests, dtype=np.int64)[dest_of_source[source_of_episode]]
     shift = offset_of_source[source_of_episode]
-    episodes = _set_column(episodes, col + "chunk_index", dest[:, 0])
-    episodes = _set_column(episodes, col + "file_index", dest[:, 1])
+    episodes = _point_to(episodes, col, dest_of_episode)
     for end in ("from_timestamp", "to_timestamp"):
         episodes = _set_column(episodes, col + end, episodes.column(col + end).to_numpy() + shift)
     return episodes
@@ -143,14 +149,15 @@ def _pack_videos(root: Path, out: Path, info: dict, episodes, video_key: str):
 
 def _write_episodes(out: Path, episodes, chunks_size: int) -> None:
     import pyarrow.parquet as pq
+    from lerobot.datasets.utils import DEFAULT_DATA_FILE_SIZE_IN_MB, DEFAULT_EPISODES_PATH
 
+    # aggregate_datasets rotates episode-metadata files at the data files' default size, too
     per_row_mb = episodes.nbytes / max(episodes.num_rows, 1) / 1024**2
-    rows = max(1, int(META_FILE_SIZE_IN_MB / max(per_row_mb, 1e-9)))
+    rows = max(1, int(DEFAULT_DATA_FILE_SIZE_IN_MB / max(per_row_mb, 1e-9)))
     starts = list(range(0, episodes.num_rows, rows))
     for (chunk, file), start in zip(_destinations(len(starts), chunks_size), starts, strict=True):
         part = episodes.slice(start, rows)
-        part = _set_column(part, "meta/episodes/chunk_index", [chunk] * part.num_rows)
-        part = _set_column(part, "meta/episodes/file_index", [file] * part.num_rows)
+        part = _point_to(part, "meta/episodes/", np.full((part.num_rows, 2), (chunk, file), dtype=np.int64))
         dst = out / DEFAULT_EPISODES_PATH.format(chunk_index=chunk, file_index=file)
         dst.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(part, dst)
