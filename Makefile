@@ -8,7 +8,7 @@ export HF_HUB_OFFLINE ?= 1
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup system venv constraints test test-slow demo bench clean
+.PHONY: setup system venv constraints test test-slow demo demo-icl bench clean
 
 setup: system venv
 
@@ -39,6 +39,10 @@ test-slow: setup
 
 demo: setup
 	bash examples/demo.sh
+
+# In-context imitation: CubeToZone, where only the prompt says which cube goes to which zone.
+demo-icl: setup
+	bash examples/demo_icl.sh
 
 bench: setup
 	$(PY) benchmarks/tokenizer_speed.py

@@ -224,3 +224,18 @@ def smooth_trajectories(n: int, length: int, dim: int = 7, seed: int = 0, n_sine
 
 
 __all__ += ["smooth_trajectories"]
+
+
+def write_task_dataset(root: str | Path, repo_id: str, tasks: list[str], **kwargs):
+    """:func:`write_synthetic_dataset` whose task ``k`` carries the text ``tasks[k]`` (e.g. an env's real task
+    text) instead of ``task_text(k)``; ``n_tasks = len(tasks)``, other arguments as there."""
+    global task_text
+    default = task_text
+    task_text = lambda k: tasks[k]  # noqa: E731 - write_synthetic_dataset reads the module's task_text
+    try:
+        return write_synthetic_dataset(root, repo_id, n_tasks=len(tasks), **kwargs)
+    finally:
+        task_text = default
+
+
+__all__ += ["write_task_dataset"]

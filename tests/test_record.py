@@ -148,7 +148,36 @@ def fake_expert_factory(env_type, task):
     return FakeExpert()
 
 
+class SeededFakeExpert(FakeExpert):
+    """Like FakeExpert, but whether it is lazy depends only on the seed (through ``rng``), not on how many
+    episodes this instance ran: the same episodes in any worker. Logs ``<pid> <speed>`` per episode to
+    ``log`` when given."""
+
+    def __init__(self, log: Path | None = None):
+        super().__init__()
+        self.log = log
+
+    def reset(self, env, rng):
+        self.lazy = rng.uniform() < 0.3
+        self.speed = rng.uniform(0.5, 1.0)
+        if self.log is not None:
+            with open(self.log, "a") as f:
+                f.write(f"{os.getpid()} {self.speed}\n")
+
+
+@dataclass
+class SeededExperts:
+    """A picklable expert factory (module-level class), for worker processes."""
+
+    log: Path | None = None
+
+    def __call__(self, env_type, task):
+        assert env_type == "histat_fake" and task in FAKE_TASKS
+        return SeededFakeExpert(self.log)
+
+
 def make_cfg(root: Path, **kw) -> rec.RecordConfig:
+    kw.setdefault("num_workers", 1)  # the in-process path; the parallel one has its own tests
     env_kw = {k.removeprefix("env_"): kw.pop(k) for k in list(kw) if k.startswith("env_") and k != "env_state_pad_to"}
     return rec.RecordConfig(env=FakeEnvConfig(**env_kw), root=str(root), repo_id="local/fake", **kw)
 
@@ -265,11 +294,14 @@ def test_resume_after_injected_crash_does_not_repeat_seeds(tmp_path):
     assert ds.num_episodes == 5 and len(ds) == int(ds.meta.episodes[4]["dataset_to_index"])
 
 
-def test_kill_9_mid_recording_then_resume(tmp_path):
+@pytest.mark.parametrize("num_workers", [1, 2], ids=["in process", "2 workers"])
+def test_kill_9_mid_recording_then_resume(tmp_path, num_workers):
     """A real interruption: the CLI in a subprocess is SIGKILLed after >= 2 saved episodes."""
+    import psutil
+
     root = tmp_path / "ds"
     args = ["--env.type=histat_fake", "--env.step_sleep_s=0.01", f"--root={root}", "--repo_id=local/fake",
-            "--num_episodes=30", "--use_videos=false"]
+            "--num_episodes=30", "--use_videos=false", f"--num_workers={num_workers}"]
     code = f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import test_record; test_record._cli_main()"
     proc = subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, env={**os.environ, "HF_HUB_OFFLINE": "1"})
@@ -281,15 +313,20 @@ def test_kill_9_mid_recording_then_resume(tmp_path):
             time.sleep(0.05)
         time.sleep(0.13)  # land somewhere inside a later episode (or its save)
         assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
+        workers = psutil.Process(proc.pid).children(recursive=True)
+        assert len(workers) >= num_workers - 1 + (num_workers > 1)  # spawn: a resource tracker + the workers
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
     finally:
         if proc.poll() is None:
             proc.kill()
+    _gone, alive = psutil.wait_procs(workers, timeout=15)
+    assert not alive, f"worker processes outlived the killed recorder: {alive}"
     info = json.loads((root / "meta" / "info.json").read_text())
     assert 2 <= info["total_episodes"] < 30
 
-    reports = rec.record_dataset(make_cfg(root, num_episodes=6), expert_factory=fake_expert_factory)
+    reports = rec.record_dataset(make_cfg(root, num_episodes=6, num_workers=num_workers),
+                                 expert_factory=fake_expert_factory)
     assert reports[0].total >= 6
     ds = load(root)
     assert ds.num_episodes == reports[0].total
@@ -297,6 +334,45 @@ def test_kill_9_mid_recording_then_resume(tmp_path):
     assert np.asarray(ds.hf_dataset["episode_index"]).max() == ds.num_episodes - 1
     side = json.loads((root / rec.SIDECAR).read_text())["tasks"]["Reach-v0"]
     assert len(set(side["seeds_tried"])) == len(side["seeds_tried"])
+
+
+def test_workers_record_the_same_episodes_in_the_same_order(tmp_path):
+    """--num_workers=2: rollouts run in other processes, and the dataset (episodes, order, values, seeds
+    saved or failed) is the one the in-process path records, for an expert deterministic given the seed."""
+    log = tmp_path / "rollouts.txt"
+    runs = {}
+    for n in (1, 2):
+        root = tmp_path / f"w{n}"
+        cfg = make_cfg(root, num_episodes=4, extra_tasks=["Push-v0"], use_videos=False, seed=3, num_workers=n)
+        reports = rec.record_dataset(cfg, expert_factory=SeededExperts(log if n == 2 else None))
+        assert [r.recorded for r in reports] == [4, 4]
+        runs[n] = (reports, load(root), json.loads((root / rec.SIDECAR).read_text())["tasks"])
+    (r1, ds1, side1), (r2, ds2, side2) = runs[1], runs[2]
+    assert sum(r.failures for r in r1) > 0, "some seeds must fail, or the order test is weak"
+    assert [(r.attempts, r.failures, r.frames) for r in r2] == [(r.attempts, r.failures, r.frames) for r in r1]
+    assert ds2.num_episodes == ds1.num_episodes == 8
+    for c in ds1.hf_dataset.column_names:
+        np.testing.assert_array_equal(np.asarray(ds2.hf_dataset[c]), np.asarray(ds1.hf_dataset[c]), err_msg=c)
+    assert list(ds2.meta.tasks.index) == list(ds1.meta.tasks.index)
+    for task in ("Reach-v0", "Push-v0"):
+        for key in ("successful_seeds", "failed_seeds"):
+            assert side2[task][key] == side1[task][key], (task, key)
+        # in-flight rollouts beyond the 4 episodes were dropped: their seeds stay tried, never reused
+        tried1, tried2 = side1[task]["seeds_tried"], side2[task]["seeds_tried"]
+        assert tried2[: len(tried1)] == tried1 and len(set(tried2)) == len(tried2)
+    pids = {int(line.split()[0]) for line in log.read_text().splitlines()}
+    assert pids and os.getpid() not in pids, "the rollouts must run in worker processes"
+    assert len(pids) <= 2
+
+
+def test_unpicklable_expert_factory_falls_back_to_one_worker(tmp_path, caplog):
+    expert = SeededFakeExpert(tmp_path / "rollouts.txt")
+    reports = rec.record_dataset(make_cfg(tmp_path / "ds", num_episodes=2, num_workers=2),
+                                 expert_factory=lambda *a: expert)
+    assert reports[0].recorded == 2
+    assert "cannot be pickled" in caplog.text
+    pids = {int(line.split()[0]) for line in (tmp_path / "rollouts.txt").read_text().splitlines()}
+    assert pids == {os.getpid()}
 
 
 def test_repair_rolls_back_info_written_ahead(tmp_path):

@@ -147,8 +147,8 @@ class PromptBank:
         if root is not None and not (Path(root) / "meta" / "info.json").is_file():
             raise PromptBankError(
                 f"prompt dataset {repo_id!r} is not on disk at {root}: set --policy.prompt_dataset_root to the "
-                "folder of the LeRobotDataset the prompts come from (the training dataset by default), or hand "
-                "a prompt in with policy.set_prompt(...)"
+                "folder of the LeRobotDataset the prompts come from (the training dataset by default), or "
+                "give the policy prompts from Python with policy.use_prompts(<dataset folder>)"
             )
         try:
             ds = LeRobotDataset(repo_id, root=root)
@@ -172,8 +172,9 @@ class PromptBank:
                 return i
         raise PromptBankError(
             f"the prompt dataset {self.dataset.meta.repo_id!r} has no episode for task {task!r}; its tasks are "
-            f"{self.tasks}. Pass --policy.prompt_task=<one of them>, another --policy.prompt_dataset_root, or "
-            "call policy.set_prompt(...)"
+            f"{self.tasks}. Pass --policy.prompt_task=<one of them>, or take the prompts from a dataset with "
+            "demonstrations of this task: --policy.prompt_dataset_root=<its folder> (Python: "
+            "policy.use_prompts(<its folder>))"
         )
 
     def episodes_of_task(self, task_index: int) -> list[int]:

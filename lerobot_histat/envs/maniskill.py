@@ -4,7 +4,9 @@
     lerobot-eval ... --env.obs_type=pixels_agent_pos --env.camera_names='[base_camera,hand_camera]' \
         --env.use_depth=true --env.observation_height=128 --env.observation_width=128
 
-Tasks: PickCube-v1, PushCube-v1, StackCube-v1 (Panda arm). Physics on the CPU (``physx_cpu``) unless
+Tasks: PickCube-v1, PushCube-v1, StackCube-v1 (Panda arm), and the in-context family
+CubeToZone-<cube>-<zone>-v1 (``lerobot_histat/envs/families/cube_to_zone.py``: nine tasks that only a prompt
+tells apart; ``info["placed"]`` says which cube rests in which zone). Physics on the CPU (``physx_cpu``) unless
 torch sees a GPU (``--env.sim_backend=auto``, the default). lerobot-eval reads the task text from the
 env's ``task_description`` attribute and the step limit from ``_max_episode_steps``.
 
@@ -24,7 +26,9 @@ Observation layout (all float32):
 * ``agent_pos`` (16): Panda joint positions (7 arm + 2 finger) then TCP position (3) and TCP
   quaternion (4, wxyz), in the world frame.
 * ``environment_state``: PickCube / PushCube (10) = cube position (3), cube quaternion (4, wxyz), goal
-  position (3); StackCube (14) = red cube pose (7) then green cube pose (7).
+  position (3); StackCube (14) = red cube pose (7) then green cube pose (7); CubeToZone (30) = red, green,
+  blue cube poses (7 each) then yellow, purple, white zone centres (3 each), the same layout for all nine
+  tasks (``--env.task_in_state=true`` appends the task's cube and zone one-hots (6): the oracle baseline).
 * ``pixels/<camera>``: uint8 HxWx3 RGB at ``observation_height x observation_width``.
 * ``pixels/<camera>_depth`` (when ``use_depth``): uint8 HxWx3, the camera's z-depth in metres mapped
   linearly from ``[0, depth_max_m]`` to ``[0, 255]`` (farther than ``depth_max_m`` saturates at 255) and
@@ -48,6 +52,7 @@ from lerobot.envs.configs import EnvConfig
 
 from lerobot_histat.envs.base import OBS_TYPES, SimEnv, SimEnvConfigMixin, check_choice, name_list
 from lerobot_histat.envs.base import depth_to_uint8, import_simulator
+from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE, TaskVariant
 
 logger = logging.getLogger(__name__)
 
@@ -60,6 +65,11 @@ class ManiSkillTask:
     #: names of the environment_state blocks, in order (each an object pose (7) or a position (3))
     state_blocks: tuple[tuple[str, int], ...]
     default_episode_length: int
+    #: ManiSkill's env id and constructor arguments when they differ from the task name (task families)
+    env_id: str | None = None
+    env_kwargs: tuple[tuple[str, str], ...] = ()
+    #: the family variant (cube, zone) of a CubeToZone task, else None
+    variant: TaskVariant | None = None
 
 
 TASKS: dict[str, ManiSkillTask] = {
@@ -79,6 +89,14 @@ TASKS: dict[str, ManiSkillTask] = {
         default_episode_length=200,
     ),
 }
+# The in-context family: nine tasks on one scene, the same observation for all from a seed.
+CUBE_TO_ZONE_BLOCKS = tuple((f"{c}_cube_pose", 7) for c in CUBE_TO_ZONE.cubes) + tuple(
+    (f"{z}_zone_pos", 3) for z in CUBE_TO_ZONE.zones)
+for _v in CUBE_TO_ZONE.variants.values():
+    TASKS[_v.task] = ManiSkillTask(
+        description=_v.description, state_blocks=CUBE_TO_ZONE_BLOCKS, default_episode_length=100,
+        env_id="CubeToZone-v1", env_kwargs=(("cube", _v.cube), ("zone", _v.zone)), variant=_v,
+    )
 
 #: cameras of ManiSkill's tabletop tasks; "hand_camera" exists on the ``panda_wristcam`` robot, which we
 #: select automatically when it is asked for.
@@ -160,6 +178,9 @@ class ManiSkillEnvConfig(SimEnvConfigMixin, EnvConfig):
     terminate_on_success: bool = True
     #: ManiSkill's initial joint noise (its default); 0 gives the same robot start every episode
     robot_init_qpos_noise: float = 0.02
+    #: CubeToZone only: append the task's cube and zone one-hots to environment_state (the oracle baseline:
+    #: the task in the observation). Off by default, so the task is said only by the prompt.
+    task_in_state: bool = False
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -181,6 +202,9 @@ class ManiSkillEnvConfig(SimEnvConfigMixin, EnvConfig):
             raise ValueError(f"episode_length must be >= 0 (0 = task default), got {self.episode_length}")
         if self.episode_length == 0:
             self.episode_length = TASKS[self.task].default_episode_length
+        if self.task_in_state and TASKS[self.task].variant is None:
+            raise ValueError(f"--env.task_in_state=true is for the CubeToZone tasks (it adds their cube and zone "
+                             f"one-hots); task {self.task!r} has one task per scene already")
         self.declare_features(self.action_dim, AGENT_POS_DIM, self.env_state_dim)
 
     # -- derived facts ------------------------------------------------------------------------------
@@ -192,7 +216,8 @@ class ManiSkillEnvConfig(SimEnvConfigMixin, EnvConfig):
 
     @property
     def env_state_dim(self) -> int:
-        return sum(n for _, n in TASKS[self.task].state_blocks)
+        extra = len(CUBE_TO_ZONE.cubes) + len(CUBE_TO_ZONE.zones) if self.task_in_state else 0
+        return sum(n for _, n in TASKS[self.task].state_blocks) + extra
 
     @property
     def robot_uids(self) -> str:
@@ -222,7 +247,12 @@ class ManiSkillEnvConfig(SimEnvConfigMixin, EnvConfig):
         }
         if self.fps != 20:
             kwargs["sim_config"] = {"sim_freq": 100, "control_freq": self.fps}
+        kwargs.update(dict(TASKS[self.task].env_kwargs))
         return kwargs
+
+    @property
+    def maniskill_env_id(self) -> str:
+        return TASKS[self.task].env_id or self.task
 
     # -- env construction ---------------------------------------------------------------------------
     def make_single_env(self, render_mode: str | None = "rgb_array") -> ManiSkillLeRobotEnv:
@@ -256,16 +286,22 @@ class ManiSkillLeRobotEnv(SimEnv):
         # Per-dimension names, used by the recorder for dataset feature "names".
         self.agent_pos_names = AGENT_POS_NAMES
         self.environment_state_names = environment_state_names(cfg.task)
+        self.variant = TASKS[cfg.task].variant
+        if cfg.task_in_state:
+            self.environment_state_names += [f"task_cube_{c}" for c in CUBE_TO_ZONE.cubes] + [
+                f"task_zone_{z}" for z in CUBE_TO_ZONE.zones]
         self.action_names = action_names(cfg.control_mode)
 
     @staticmethod
     def _make_maniskill_env(cfg: ManiSkillEnvConfig, render_mode: str | None):
         import_simulator("mani_skill.envs", "mani-skill")  # registers the tasks with gymnasium
+        if TASKS[cfg.task].variant is not None:
+            import lerobot_histat.envs.families.cube_to_zone_scene  # noqa: F401  (registers CubeToZone-v1)
 
         kwargs = dict(cfg.gym_kwargs)
         kwargs["render_mode"] = render_mode
         try:
-            return gym.make(cfg.task, disable_env_checker=True, **kwargs)
+            return gym.make(cfg.maniskill_env_id, disable_env_checker=True, **kwargs)
         except RuntimeError as e:
             msg = str(e)
             if "vk::" in msg or "Vulkan" in msg or "vulkan" in msg or "render device" in msg.lower():
@@ -276,6 +312,8 @@ class ManiSkillLeRobotEnv(SimEnv):
     def _objects(self):
         """(moved cube actor, goal position or target cube actor) for the task."""
         u = self.unwrapped_ms
+        if self.variant is not None:
+            return u.cubes[u.target_cube], u.zones[u.target_zone]
         if self.task == "PickCube-v1":
             return u.cube, u.goal_site
         if self.task == "PushCube-v1":
@@ -287,7 +325,8 @@ class ManiSkillLeRobotEnv(SimEnv):
 
         Keys: ``tcp_pos``, ``tcp_quat``, ``qpos`` (9), ``gripper_opening`` (finger gap, m), ``is_grasped``,
         ``cube_pos``, ``cube_quat``, ``cube_half_size``; PickCube/PushCube add ``goal_pos``; StackCube
-        adds ``target_cube_pos``, ``target_cube_quat``.
+        adds ``target_cube_pos``, ``target_cube_quat``; CubeToZone: ``cube_*`` is the task's cube, ``goal_pos``
+        its zone's centre, and ``cube_poses (3, 7)``, ``zone_pos (3, 3)`` all objects (colour order).
         """
         u = self.unwrapped_ms
         tcp = u.agent.tcp.pose
@@ -308,13 +347,28 @@ class ManiSkillLeRobotEnv(SimEnv):
             out["target_cube_quat"] = _np(other.pose.q).astype(np.float32)
         else:
             out["goal_pos"] = _np(other.pose.p).astype(np.float32)
+        if self.variant is not None:
+            out["cube_poses"] = np.stack([_np(c.pose.raw_pose) for c in u.cubes]).astype(np.float32)
+            out["zone_pos"] = np.stack([_np(z.pose.p) for z in u.zones]).astype(np.float32)
         return out
+
+    def placed(self) -> np.ndarray:
+        """CubeToZone: ``(3, 3)`` bools, cube i (red, green, blue) resting released in zone j (yellow, purple,
+        white); judged by the simulator, whatever the policy was asked to do."""
+        if self.variant is None:
+            raise ValueError(f"placed() is for the CubeToZone tasks, not {self.task!r}")
+        return _np(self.unwrapped_ms.placed()).astype(bool)
 
     # -- observations --------------------------------------------------------------------------------
     def _observation(self, ms_obs) -> dict[str, Any]:
         s = self.privileged_state()
         agent_pos = np.concatenate([s["qpos"], s["tcp_pos"], s["tcp_quat"]]).astype(np.float32)
-        if self.task == "StackCube-v1":
+        if self.variant is not None:
+            env_state = [s["cube_poses"].reshape(-1), s["zone_pos"].reshape(-1)]
+            if self.cfg.task_in_state:
+                env_state += [np.eye(3, dtype=np.float32)[CUBE_TO_ZONE.cubes.index(self.variant.cube)],
+                              np.eye(3, dtype=np.float32)[CUBE_TO_ZONE.zones.index(self.variant.zone)]]
+        elif self.task == "StackCube-v1":
             env_state = [s["cube_pos"], s["cube_quat"], s["target_cube_pos"], s["target_cube_quat"]]
         else:
             env_state = [s["cube_pos"], s["cube_quat"], s["goal_pos"]]
@@ -355,7 +409,10 @@ class ManiSkillLeRobotEnv(SimEnv):
     @staticmethod
     def _info(ms_info: dict) -> dict[str, Any]:
         success = bool(_np(ms_info["success"])) if "success" in ms_info else False
-        return {"is_success": success}
+        info: dict[str, Any] = {"is_success": success}
+        if "placed" in ms_info:  # CubeToZone: which cube rests in which zone (all nine pairs)
+            info["placed"] = _np(ms_info["placed"]).astype(bool)
+        return info
 
     def render(self) -> np.ndarray:
         if self.render_mode != "rgb_array":

@@ -1,4 +1,5 @@
-"""Scripted experts for ManiSkill3 PickCube-v1, PushCube-v1 and StackCube-v1 (Panda, end-effector control).
+"""Scripted experts for ManiSkill3 PickCube-v1, PushCube-v1, StackCube-v1 and the CubeToZone family (Panda,
+end-effector control).
 
 Each expert is a small phase machine over way-points computed, every step, from
 ``env.privileged_state()`` (TCP pose, cube poses, goal), so it is closed-loop: a cube that slips or
@@ -198,11 +199,72 @@ class PickCubeExpert(ManiSkillCubeExpert):
         return self._action(s, s["tcp_pos"] + cube_to_goal, GRIPPER_CLOSED, self.yaw_target)
 
 
+class CarryAndPlaceExpert(ManiSkillCubeExpert):
+    """Pick the cube, carry it above a place point, lower it there, release and back off.
+
+    Subclasses say where (:meth:`place_point`: the cube centre's resting position).
+    """
+
+    def place_point(self, s: dict) -> np.ndarray:
+        raise NotImplementedError
+
+    def retreat_height(self, s: dict) -> float:
+        """TCP height to back off to after the release."""
+        return float(self.place_point(s)[2]) + 0.13
+
+    def reset(self, env, rng: np.random.Generator) -> None:
+        super().reset(env, rng)
+        self.carry_height = float(rng.uniform(0.05, 0.09))  # clearance of the held cube over the place point
+        self.release_wait = int(rng.integers(3, 6))
+
+    def act(self, env) -> np.ndarray:
+        s = env.privileged_state()
+        if self.phase == "give_up":
+            return self._hold(s, GRIPPER_OPEN)
+        if self.phase not in ("release", "retreat"):
+            action = self._pick(s)
+            if action is not None:
+                return action
+        cube, place = s["cube_pos"], self.place_point(s)
+        above = place + np.array([0.0, 0.0, self.carry_height])
+        tcp_offset = s["tcp_pos"] - cube  # carry the cube, not the TCP, to the way-point
+        if self.phase == "lift":
+            self._set_phase("carry")
+        if self.phase == "carry":
+            if np.linalg.norm(cube[:2] - above[:2]) < 0.005 and abs(cube[2] - above[2]) < 0.015:
+                self._set_phase("lower")
+            else:
+                # rise first, then travel (why: do not sweep the held cube into another object)
+                waypoint = above.copy()
+                if cube[2] < above[2] - 0.02:
+                    waypoint[:2] = cube[:2] + 0.3 * (above[:2] - cube[:2])
+                return self._action(s, waypoint + tcp_offset, GRIPPER_CLOSED, self.yaw_target)
+        if self.phase == "lower":
+            if abs(cube[2] - place[2]) < 0.004 and np.linalg.norm(cube[:2] - place[:2]) < 0.006:
+                self._set_phase("release")
+            else:
+                return self._action(s, place + tcp_offset, GRIPPER_CLOSED, self.yaw_target, speed=0.25)
+        if self.phase == "release":
+            self.phase_steps += 1
+            if self.phase_steps > self.release_wait and s["gripper_opening"] > 0.06:
+                self._set_phase("retreat")
+            return self._hold(s, GRIPPER_OPEN)
+        # retreat: straight up with an open gripper, then stay
+        up = np.array([s["tcp_pos"][0], s["tcp_pos"][1], self.retreat_height(s)])
+        return self._action(s, up, GRIPPER_OPEN, self.yaw_target, speed=0.3)
+
+
 @register_expert
-class StackCubeExpert(ManiSkillCubeExpert):
+class StackCubeExpert(CarryAndPlaceExpert):
     """Pick the red cube, carry it above the green cube, lower it on top, release and back off."""
 
     tasks = (("maniskill", "StackCube-v1"),)
+
+    def place_point(self, s: dict) -> np.ndarray:
+        return s["target_cube_pos"] + np.array([0.0, 0.0, 2 * float(s["cube_half_size"]) + 0.002])
+
+    def retreat_height(self, s: dict) -> float:
+        return float(s["target_cube_pos"][2]) + 0.15
 
     def _grasp_yaw(self, s: dict, cube_quat: np.ndarray) -> float:
         """Of the two grasp headings (cube faces), the one whose open fingers stay clear of the green cube."""
@@ -218,47 +280,30 @@ class StackCubeExpert(ManiSkillCubeExpert):
         other = _closest_symmetric_yaw(nearest + math.pi / 2, _yaw(s["tcp_quat"]), math.pi)
         return other if clash(other) < clash(nearest) - 0.2 else nearest
 
+
+def _cube_to_zone_tasks() -> tuple[tuple[str, str], ...]:
+    from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
+
+    return tuple(("maniskill", task) for task in CUBE_TO_ZONE.variants)
+
+
+@register_expert
+class CubeToZoneExpert(CarryAndPlaceExpert):
+    """CubeToZone-<cube>-<zone>-v1: pick the task's cube and set it down in the centre of the task's zone.
+
+    The env's privileged state names the task's cube and zone (``cube_pos``, ``goal_pos``); the other cubes
+    stay where they are (the carry height clears them).
+    """
+
+    tasks = _cube_to_zone_tasks()
+
     def reset(self, env, rng: np.random.Generator) -> None:
         super().reset(env, rng)
-        self.carry_height = float(rng.uniform(0.05, 0.09))  # clearance of the held cube over the target
-        self.release_wait = int(rng.integers(3, 6))
+        self.carry_height = float(rng.uniform(0.07, 0.10))  # the held cube passes over the other cubes
+        self.place_jitter = rng.uniform(-0.008, 0.008, size=2)  # where in the zone it lands
 
-    def act(self, env) -> np.ndarray:
-        s = env.privileged_state()
-        if self.phase == "give_up":
-            return self._hold(s, GRIPPER_OPEN)
-        if self.phase not in ("release", "retreat"):
-            action = self._pick(s)
-            if action is not None:
-                return action
-        cube, target = s["cube_pos"], s["target_cube_pos"]
-        on_top = target + np.array([0.0, 0.0, 2 * float(s["cube_half_size"]) + 0.002])
-        above = on_top + np.array([0.0, 0.0, self.carry_height])
-        tcp_offset = s["tcp_pos"] - cube  # carry the cube, not the TCP, to the way-point
-        if self.phase == "lift":
-            self._set_phase("carry")
-        if self.phase == "carry":
-            if np.linalg.norm(cube[:2] - above[:2]) < 0.005 and abs(cube[2] - above[2]) < 0.015:
-                self._set_phase("lower")
-            else:
-                # rise first, then travel (why: do not sweep the held cube into the target cube)
-                waypoint = above.copy()
-                if cube[2] < above[2] - 0.02:
-                    waypoint[:2] = cube[:2] + 0.3 * (above[:2] - cube[:2])
-                return self._action(s, waypoint + tcp_offset, GRIPPER_CLOSED, self.yaw_target)
-        if self.phase == "lower":
-            if abs(cube[2] - on_top[2]) < 0.004 and np.linalg.norm(cube[:2] - on_top[:2]) < 0.006:
-                self._set_phase("release")
-            else:
-                return self._action(s, on_top + tcp_offset, GRIPPER_CLOSED, self.yaw_target, speed=0.25)
-        if self.phase == "release":
-            self.phase_steps += 1
-            if self.phase_steps > self.release_wait and s["gripper_opening"] > 0.06:
-                self._set_phase("retreat")
-            return self._hold(s, GRIPPER_OPEN)
-        # retreat: straight up with an open gripper, then stay
-        up = np.array([s["tcp_pos"][0], s["tcp_pos"][1], target[2] + 0.15])
-        return self._action(s, up, GRIPPER_OPEN, self.yaw_target, speed=0.3)
+    def place_point(self, s: dict) -> np.ndarray:
+        return np.array([*(s["goal_pos"][:2] + self.place_jitter), float(s["cube_half_size"]) + 0.002])
 
 
 @register_expert

@@ -28,6 +28,10 @@ Behaviour worth knowing:
 * Seeds: attempt ``a`` of a task resets the env with ``seed + a`` and seeds the expert's rng with it;
   attempts are counted in ``<root>/meta/histat_recording.json`` (written before each attempt), so a
   resumed run never repeats a seed.
+* Parallel: ``--num_workers=N`` (default 0 = one per CPU core) runs the expert rollouts in N spawned
+  processes; this process alone writes the dataset, saving episodes in seed order, so the dataset does
+  not depend on N (for an expert deterministic given the seed). Rollouts still in flight when a task has
+  its episodes are dropped; their seeds stay used. ``--num_workers=1`` runs everything in this process.
 * Several tasks: ``--extra_tasks=[...]`` (same env type and settings) or several runs into the same
   ``--root`` append episodes with new ``task_index`` values. All tasks must produce the same features;
   ``--env_state_pad_to=N`` zero-pads ``environment_state`` so tasks with different object counts fit.
@@ -41,6 +45,7 @@ One module per job:
 ``dataset_root.py``    what the root folder holds: refusing foreign folders and datasets, episode counts
 ``seeds.py``           the attempt counters (``meta/histat_recording.json``) that make seeds unique
 ``task_recorder.py``   one task's env + expert: per-task env configs, rollouts into frames
+``parallel.py``        the worker processes running rollouts (``--num_workers``)
 ``writer.py``          the LeRobotDataset being written, checkpointed (finalize + resume) for durability
 ``repair.py``          repairing what an interrupted recording left behind
 ``packing.py``         writing a dataset's one-file-per-episode checkpoints as few large files, one pass

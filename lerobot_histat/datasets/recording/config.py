@@ -35,6 +35,11 @@ class RecordConfig:
     #: when every task has its episodes, merge the one-file-per-episode checkpoints into LeRobot's usual
     #: large files (reading a dataset of many small files is slow); done in a copy, swapped in atomically
     compact: bool = True
+    #: processes running expert rollouts (0 = ``os.cpu_count()``, 1 = all in this process); the main process
+    #: stays the only writer and saves the episodes in seed order, so the dataset is the same for any value
+    #: (for an expert that is deterministic given the seed). Never more than the episodes still needed;
+    #: an expert factory that cannot be pickled (a lambda) falls back to 1 with a warning
+    num_workers: int = 0
 
     def __post_init__(self) -> None:
         if self.num_episodes < 0:
@@ -43,6 +48,8 @@ class RecordConfig:
             raise ValueError(f"--checkpoint_every must be >= 1, got {self.checkpoint_every}")
         if self.max_attempts < 0:
             raise ValueError(f"--max_attempts must be >= 0 (0 = automatic), got {self.max_attempts}")
+        if self.num_workers < 0:
+            raise ValueError(f"--num_workers must be >= 0 (0 = one per CPU core), got {self.num_workers}")
         if isinstance(self.extra_tasks, str):
             self.extra_tasks = [t.strip() for t in self.extra_tasks.strip("[]").split(",") if t.strip()]
 

@@ -124,5 +124,11 @@ class TaskRecorder:
                 return success, t + 1
         return success, self.limit
 
+    def episode(self, seed: int) -> tuple[bool, list[dict]]:
+        """:meth:`rollout` into a list: (success, the frames ``add_frame`` would have received)."""
+        frames: list[dict] = []
+        success, _length = self.rollout(seed, frames.append)
+        return success, frames
+
     def close(self) -> None:
         self.env.close()

@@ -9,6 +9,7 @@ from lerobot_histat.policies.icrt_histat.processor_icrt_histat import (
     make_icrt_histat_pre_post_processors,
     use_prompts,
 )
+from lerobot_histat.policies.icrt_histat.prompts import PromptLibrary
 
 __all__ = [
     "ICRT",
@@ -16,6 +17,7 @@ __all__ = [
     "ICRTHistatConfig",
     "ICRTHistatPolicy",
     "ObservationMismatchError",
+    "PromptLibrary",
     "find_context_step",
     "make_icrt_histat_pre_post_processors",
     "use_prompts",

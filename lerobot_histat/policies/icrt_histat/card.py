@@ -22,8 +22,9 @@ ICRT_HISTAT_CARD = PolicyCardSpec(
             "pre-processor's `icrt_histat_context` step), so `lerobot-eval --policy.path=...` needs no dataset "
             "on disk. At `reset()` the policy picks one per environment by the task text LeRobot passes with "
             "the observation; `--policy.prompt_task`, `--policy.prompt_episode` and `--policy.prompt_sampling` "
-            "override the choice, and `lerobot_histat.policies.icrt_histat.use_prompts(preprocessor, ...)` hands "
-            "in other demonstrations from Python."
+            "override the choice. Demonstrations the checkpoint never saw (e.g. of a new task) come from any local "
+            "LeRobotDataset with the same features: `lerobot-eval --policy.path=... "
+            "--policy.prompt_dataset_root=<folder>`, or `policy.use_prompts(<folder>)` in Python."
         )),
     ),
     architecture_fields=(

@@ -87,11 +87,14 @@ class ICRTHistatConfig(PreTrainedConfig):
         allow_same_episode_prompt: a task with a single episode raises an error unless this is True, in
             which case that episode prompts itself (with a warning).
         prompt_dataset_repo_id / prompt_dataset_root: LeRobotDataset the pre-processor draws training prompts
-            from (filled with the training dataset automatically).
+            from (filled with the training dataset automatically). At inference (``lerobot-eval
+            --policy.path=CKPT``) set to another local LeRobotDataset, the prompts come from it
+            (``ICRTHistatPolicy.use_prompts``) instead of the checkpoint's own, e.g. demonstrations of a task
+            the checkpoint never saw; a folder that is not a LeRobotDataset is an error.
         queries_per_prompt: training query windows (of one task) that share one prompt.
         prompt_library_episodes_per_task: demonstrations per task the checkpoint keeps for inference (in the
             pre-processor's state), so ``lerobot-eval --policy.path=...`` needs no dataset on disk.
-        prompt_task: task text to use when the observation carries none (or an empty string).
+        prompt_task: task text whose demonstration prompts the policy, instead of the observation's task text.
         prompt_episode: force this episode index as the prompt (must belong to the task).
         prompt_sampling: ``'first'`` = lowest episode index of the task; ``'random'`` = a seeded draw per
             ``reset()``.
@@ -188,6 +191,13 @@ class ICRTHistatConfig(PreTrainedConfig):
             _invalid(f"--policy.prompt_subsample must be 'uniform' or 'truncate', got {self.prompt_subsample!r}")
         if self.prompt_sampling not in ("first", "random"):
             _invalid(f"--policy.prompt_sampling must be 'first' or 'random', got {self.prompt_sampling!r}")
+        if not self.use_prompt:
+            asked = [f"--policy.{n}={getattr(self, n)}" for n, default in
+                     (("prompt_task", None), ("prompt_episode", None), ("prompt_sampling", "first"))
+                     if getattr(self, n) != default]
+            if asked:
+                _invalid(f"{', '.join(asked)} cannot be honoured with --policy.use_prompt=false (the BC-Transformer "
+                         "baseline reads no prompt); drop them, or use a policy trained with prompts")
         if not self.vision_backbone == "resnet18":
             _invalid(f"only vision_backbone='resnet18' is supported, got {self.vision_backbone!r}")
         need = 2 * ((self.max_prompt_steps if self.use_prompt else 0) + self.n_query_steps)

@@ -45,6 +45,7 @@ from lerobot_histat.policies.icrt_histat.configuration_icrt_histat import (
     ICRTHistatConfig,
 )
 from lerobot_histat.policies.icrt_histat.processor_icrt_histat import ACTION_TIMESTAMPS, PROMPT, PROMPT_INDEX
+from lerobot_histat.policies.icrt_histat.prompts import PromptLibrary
 from lerobot_histat.policies.config_utils import check_dataset_features
 from lerobot_histat.policies.model_card import build_model_card
 from lerobot_histat.policies.observation_encoder import ObservationEncoder, ObservationShapeError, mlp
@@ -218,6 +219,10 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         # Exponential moving average of the weights, used for inference (saved with the checkpoint).
         self.model_ema = copy.deepcopy(self.model).requires_grad_(False) if config.ema_decay > 0 else None
         self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long), persistent=config.ema_decay > 0)
+        # Prompts given with use_prompts (None: the library the pre-processor attaches) and the checkpoint the
+        # policy was loaded from (its pre-processor normalises them). Neither is part of the state dict.
+        self._prompt_library: PromptLibrary | None = None
+        self._checkpoint: tuple[str, str | None] | None = None
         self.reset()
 
     @property
@@ -243,9 +248,19 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         self.ema_updates += 1
 
     @classmethod
-    def from_pretrained(cls, pretrained_name_or_path, *, strict: bool = True, **kwargs):
-        """As LeRobot's, but strict by default (a missing weight is an error, not a random init) and with a
-        clear error for checkpoints of the earlier layout."""
+    def from_pretrained(cls, pretrained_name_or_path, *, config: ICRTHistatConfig | None = None, strict: bool = True,
+                        **kwargs):
+        """As LeRobot's, but strict by default (a missing weight is an error, not a random init), with a clear
+        error for checkpoints of the earlier layout, and honouring the prompt options of ``config``.
+
+        ``config`` is the checkpoint's config with overrides (``lerobot-eval --policy.path=CKPT --policy.*``).
+        When it changes where prompts come from -- ``prompt_dataset_root`` / ``prompt_dataset_repo_id``, or
+        how they are cut (``max_prompt_steps``, ``prompt_subsample``, ``prompt_library_episodes_per_task``) --
+        the prompts are read from that dataset with :meth:`use_prompts` (an error if it cannot be read); a
+        new ``prompt_episode`` is read from the prompt dataset when it is on disk (else it must be among the
+        checkpoint's own prompt demonstrations). Prompt options on a checkpoint trained without prompts are
+        an error.
+        """
         path = os.path.join(str(pretrained_name_or_path), "model.safetensors")
         if os.path.isfile(path):
             from safetensors import safe_open
@@ -259,7 +274,91 @@ class ICRTHistatPolicy(PreTrainedPolicy):
                     "This version keeps statistics and prompts in the pre-processor: retrain it with lerobot-train "
                     "(same options), or evaluate it with lerobot-histat 0.1."
                 )
-        return super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
+        policy = super().from_pretrained(pretrained_name_or_path, config=config, strict=strict, **kwargs)
+        policy._checkpoint = (str(pretrained_name_or_path), kwargs.get("revision"))
+        if config is not None:
+            from lerobot.configs.policies import PreTrainedConfig
+
+            hub = {k: kwargs[k] for k in ("revision", "cache_dir", "token", "local_files_only") if k in kwargs}
+            policy._honour_prompt_options(PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub))
+        return policy
+
+    # Options that decide which demonstrations the prompts are and how they are cut; the checkpoint's own
+    # library was made with the saved values, so changing one means reading the prompts from their dataset.
+    PROMPT_SOURCE_OPTIONS = ("prompt_dataset_root", "prompt_dataset_repo_id", "max_prompt_steps", "prompt_subsample",
+                             "prompt_library_episodes_per_task")
+    PROMPT_CHOICE_OPTIONS = ("prompt_task", "prompt_episode", "prompt_sampling")
+
+    def _honour_prompt_options(self, saved: ICRTHistatConfig) -> None:
+        """Compare the (overridden) config with the checkpoint's saved one; act on or refuse what changed."""
+        cfg = self.config
+
+        def value(c, name):
+            v = getattr(c, name, None)
+            return os.path.normpath(os.path.expanduser(str(v))) if name == "prompt_dataset_root" and v else v
+
+        changed = [n for n in self.PROMPT_SOURCE_OPTIONS if value(cfg, n) != value(saved, n)]
+        flags = lambda names: ", ".join(f"--policy.{n}={getattr(cfg, n)}" for n in names)  # noqa: E731
+        if not cfg.use_prompt:
+            asked = changed + [n for n in self.PROMPT_CHOICE_OPTIONS if value(cfg, n) != value(saved, n)]
+            if asked:
+                raise PromptBankError(
+                    f"{flags(asked)}: this checkpoint was trained without prompts (use_prompt=false, the "
+                    "BC-Transformer baseline), so prompt options cannot be honoured; drop them, or evaluate a "
+                    "checkpoint trained with prompts"
+                )
+            return
+        root, repo_id = cfg.prompt_dataset_root, cfg.prompt_dataset_repo_id
+        if "prompt_dataset_repo_id" in changed and "prompt_dataset_root" not in changed:
+            root = None  # a new repo id alone: LeRobot's local copy of it, not the training dataset's folder
+        elif "prompt_dataset_root" in changed and "prompt_dataset_repo_id" not in changed:
+            repo_id = None  # the training dataset's name would mislabel another folder
+        if not changed:
+            # A new prompt_episode: read it from the prompt dataset when that is here (the checkpoint's library
+            # holds only the first few episodes per task); otherwise choose_prompts looks for it in the library.
+            on_disk = root is not None and os.path.isfile(os.path.join(os.path.expanduser(root), "meta", "info.json"))
+            if cfg.prompt_episode is None or cfg.prompt_episode == saved.prompt_episode or not on_disk:
+                return
+            changed = ["prompt_episode"]
+        try:
+            self.use_prompts(root, repo_id=repo_id)
+        except PromptBankError as e:
+            raise PromptBankError(f"{flags(changed)}: cannot take the prompts from that dataset: {e}") from e
+
+    # -- prompts -------------------------------------------------------------------------------------
+    def use_prompts(self, dataset_or_root, *, repo_id: str | None = None, episodes: list[int] | None = None,
+                    preprocessor=None) -> PromptLibrary:
+        """Take the rollout prompts from a local LeRobotDataset of demonstrations (any, e.g. of a task the
+        checkpoint never saw) instead of the ones the checkpoint carries.
+
+        Args:
+            dataset_or_root: an opened ``LeRobotDataset`` or the folder of one (``repo_id`` is then only its
+                name; None with ``repo_id``: LeRobot's local copy of that repo). Nothing is downloaded.
+            episodes: which demonstrations; default ``[config.prompt_episode]`` if that is set, else the first
+                ``config.prompt_library_episodes_per_task`` episodes of every task.
+            preprocessor: the policy's pre-processor; default: the one saved with the checkpoint this policy was
+                loaded from. Its prompt normaliser (the training statistics) normalises the prompts.
+
+        The dataset's features must have the checkpoint's shapes. At every ``reset()`` the policy picks one
+        demonstration per environment by the task text of the observation, as before (``prompt_task``,
+        ``prompt_episode``, ``prompt_sampling`` apply). Returns the :class:`PromptLibrary` now in use.
+        Raises :class:`PromptBankError` (with the fix) for a use_prompt=false policy, a missing dataset, a
+        feature of the wrong shape or an unknown episode. ``lerobot-eval --policy.path=CKPT
+        --policy.prompt_dataset_root=DIR`` calls this.
+        """
+        path, revision = self._checkpoint or (None, None)
+        if self.config.pretrained_path is not None:
+            path = str(self.config.pretrained_path)
+        self._prompt_library = PromptLibrary.from_dataset(
+            self.config, dataset_or_root, repo_id=repo_id, episodes=episodes, preprocessor=preprocessor,
+            pretrained_path=path, revision=revision)
+        self.reset()
+        return self._prompt_library
+
+    @property
+    def prompt_library(self) -> PromptLibrary | None:
+        """The prompts given with :meth:`use_prompts` (None: the library the pre-processor attaches is used)."""
+        return self._prompt_library
 
     # -- setup helpers -------------------------------------------------------------------------------
     def _fit_tokenizer(self, meta, stats) -> None:
@@ -385,18 +484,31 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         """The rollout's decoder context (prompt + the query steps it holds), or None before the first step."""
         return self._context
 
+    def _prompts(self, batch: dict[str, Any], device=None) -> tuple[dict[str, Any], str]:
+        """The prompt library to choose from (``prompt.*`` entries) and a description of it: the policy's own
+        (:meth:`use_prompts`) or the one the pre-processor attached to ``batch``."""
+        if self._prompt_library is not None:
+            return self._prompt_library.batch(device), self._prompt_library.source
+        if f"{PROMPT}task" not in batch:
+            raise PromptBankError(
+                "the observation carries no prompt library and the policy holds none: pass the observation through "
+                "the icrt_histat pre-processor saved with the checkpoint (lerobot-eval does), or give the policy "
+                "prompt demonstrations with policy.use_prompts(<dataset root>) (lerobot-eval: "
+                "--policy.prompt_dataset_root=<dataset root>)"
+            )
+        return batch, "checkpoint's prompt library"
+
     def choose_prompts(self, batch: dict[str, Any], n: int) -> Tensor:
         """Library rows ``(n,)`` of the prompt each environment reads, by the task text of the observation
         (``batch["task"]``) or ``--policy.prompt_task``; ``prompt_episode`` / ``prompt_sampling`` choose among
-        a task's demonstrations."""
+        a task's demonstrations. The library is the policy's own if :meth:`use_prompts` gave it one, else the
+        one the pre-processor attached."""
         cfg = self.config
-        if f"{PROMPT}task" not in batch:
-            raise PromptBankError(
-                "the observation carries no prompt library: pass it through the icrt_histat pre-processor "
-                "(lerobot-eval does; in your own loop use the processors saved with the checkpoint)"
-            )
-        texts = [t.strip() for t in batch[f"{PROMPT}task"]]
-        episodes = batch[f"{PROMPT}episode_index"].tolist()
+        lib, source = self._prompts(batch)
+        texts = [t.strip() for t in lib[f"{PROMPT}task"]]
+        episodes = lib[f"{PROMPT}episode_index"].tolist()
+        fix = ("lerobot-eval --policy.prompt_dataset_root=<folder of a LeRobotDataset with demonstrations of it> "
+               "(Python: policy.use_prompts(<folder>))")
         tasks = batch.get("task")
         tasks = [tasks] * n if isinstance(tasks, str) else list(tasks) if tasks is not None else [None] * n
         rows = []
@@ -405,22 +517,24 @@ class ICRTHistatPolicy(PreTrainedPolicy):
             if not text:
                 if len(set(texts)) != 1:
                     raise PromptBankError(
-                        f"the observation carries no task text and the prompt library holds {sorted(set(texts))}; "
+                        f"the observation carries no task text and the {source} holds {sorted(set(texts))}; "
                         "set --policy.prompt_task"
                     )
                 text = texts[0]
             cands = [i for i, t in enumerate(texts) if t == text]
             if not cands:
                 raise PromptBankError(
-                    f"the prompt library has no episode for task {text!r}; its tasks are {sorted(set(texts))}. "
-                    "Pass --policy.prompt_task=<one of them>, or hand in demonstrations of this task with "
-                    "lerobot_histat.policies.icrt_histat.use_prompts(preprocessor, ...)"
+                    f"the {source} has no episode for task {text!r}; its tasks are {sorted(set(texts))}. Give the "
+                    f"policy demonstrations of this task: {fix}; or pass --policy.prompt_task=<one of them>"
                 )
             if cfg.prompt_episode is not None:
                 pick = [i for i in cands if episodes[i] == cfg.prompt_episode]
                 if not pick:
-                    raise PromptBankError(f"--policy.prompt_episode={cfg.prompt_episode} is not among the prompt "
-                                          f"demonstrations of task {text!r} (episodes {[episodes[i] for i in cands]})")
+                    raise PromptBankError(
+                        f"--policy.prompt_episode={cfg.prompt_episode} is not among the prompt demonstrations of "
+                        f"task {text!r} in the {source} (episodes {[episodes[i] for i in cands]}); pick one of "
+                        f"those, or take the prompts from the dataset that holds it: {fix}"
+                    )
                 rows.append(pick[0])
             elif cfg.prompt_sampling == "random":
                 rows.append(cands[int(self._prompt_draws.integers(len(cands)))])
@@ -433,7 +547,8 @@ class ICRTHistatPolicy(PreTrainedPolicy):
             return (torch.zeros(B, 0, self.config.d_model, device=device),
                     torch.zeros(B, 0, dtype=torch.bool, device=device))
         rows = self.choose_prompts(batch, B).to(device)
-        prompt = {k: v.index_select(0, rows) for k, v in split_prompt(batch).items() if isinstance(v, Tensor)}
+        lib, _ = self._prompts(batch, device)
+        prompt = {k: v.index_select(0, rows) for k, v in split_prompt(lib).items() if isinstance(v, Tensor)}
         p_x, p_valid, _ = self.inference_model.prompt_tokens(prompt, with_losses=False)
         return p_x, p_valid
 

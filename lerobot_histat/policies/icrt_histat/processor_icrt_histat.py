@@ -15,7 +15,8 @@ Pre-processor (every training batch and every rollout observation goes through i
   what HiST-AT's temporal decoder reconstructs). At inference: the prompt *library* -- a few
   demonstrations per task, stored in the checkpoint (``policy_preprocessor_step_*.safetensors``), so a
   checkpoint evaluates anywhere without its training dataset; the policy picks one per environment by the
-  task text (``--policy.prompt_task`` / ``prompt_episode`` / ``prompt_sampling``).
+  task text (``--policy.prompt_task`` / ``prompt_episode`` / ``prompt_sampling``). A policy given prompts of
+  its own (``ICRTHistatPolicy.use_prompts``, ``prompts.py``) reads those instead.
 - :class:`ICRTPromptNormalizerStep` normalises the ``prompt.*`` features with the same statistics and
   LeRobot code as the query.
 
@@ -60,6 +61,26 @@ ACTION_TIMESTAMPS = "action_timestamps"
 
 class ObservationMismatchError(ValueError):
     """An observation does not match the features the policy was trained on."""
+
+
+def prompt_keys(config: ICRTHistatConfig) -> tuple[list[str], list[str]]:
+    """The observation features a prompt demonstration carries besides ``action``: (non-image, camera) keys."""
+    return ([k for k, ft in config.input_features.items() if ft.type is not FeatureType.VISUAL],
+            sorted(config.image_features))
+
+
+def library_tensors(prompts: list[PromptEpisode]) -> dict[str, Tensor]:
+    """Unnormalised demonstrations -> the ``prompt.*`` tensors of an inference library (right-padded)."""
+    if not prompts:
+        raise PromptBankError("a prompt library needs at least one prompt demonstration")
+    batch = PromptBank.collate(prompts)
+    lib = {f"{PROMPT}{k}": v for k, v in batch.items() if k not in ("timestamps", "prompt_is_pad")}
+    lib[f"{PROMPT}timestamps"] = batch["timestamps"]
+    lib[f"{PROMPT}is_pad"] = batch["prompt_is_pad"]
+    lib[f"{PROMPT}episode_index"] = torch.tensor([p.episode_index for p in prompts])
+    lib[f"{PROMPT}task_index"] = torch.tensor([p.task_index for p in prompts])
+    lib[f"{PROMPT}episode_length"] = torch.tensor([p.episode_length for p in prompts])
+    return lib
 
 
 def _comp(transition) -> dict[str, Any]:
@@ -164,7 +185,8 @@ class ICRTContextStep(ProcessorStep):
                 raise PromptBankError(
                     "no prompt dataset: the pre-processor's icrt_histat_context step has no repo_id/root. Build the "
                     "processors from a policy created from a dataset (make_policy(cfg, ds_meta=...), as lerobot-train "
-                    "does), or call use_prompts(preprocessor, dataset=...)"
+                    "does), or give the policy its prompts with policy.use_prompts(<dataset root>) "
+                    "(lerobot-eval: --policy.prompt_dataset_root=<dataset root>)"
                 )
             self._bank = PromptBank.from_repo(
                 self.repo_id, self.root, state_keys=self.state_keys, image_keys=self.image_keys,
@@ -189,16 +211,7 @@ class ICRTContextStep(ProcessorStep):
     def set_library(self, prompts: list[PromptEpisode], tasks: list[str]) -> None:
         """Use these (unnormalised) demonstrations as the inference prompts; ``tasks[i]`` is the task text
         of ``prompts[i]``."""
-        if not prompts:
-            raise PromptBankError("set_library needs at least one prompt demonstration")
-        batch = PromptBank.collate(prompts)
-        lib = {f"{PROMPT}{k}": v for k, v in batch.items() if k not in ("timestamps", "prompt_is_pad")}
-        lib[f"{PROMPT}timestamps"] = batch["timestamps"]
-        lib[f"{PROMPT}is_pad"] = batch["prompt_is_pad"]
-        lib[f"{PROMPT}episode_index"] = torch.tensor([p.episode_index for p in prompts])
-        lib[f"{PROMPT}task_index"] = torch.tensor([p.task_index for p in prompts])
-        lib[f"{PROMPT}episode_length"] = torch.tensor([p.episode_length for p in prompts])
-        self._library, self._library_device = lib, None
+        self._library, self._library_device = library_tensors(prompts), None
         self.library_tasks = list(tasks)
 
     def library(self) -> dict[str, Tensor]:
@@ -216,7 +229,8 @@ class ICRTContextStep(ProcessorStep):
         device = next((v.device for v in obs.values() if isinstance(v, Tensor)), torch.device("cpu"))
         if isinstance(action, Tensor) and action.ndim == 3 and "episode_index" in comp:
             comp.update(self._training_context(comp, device))
-        elif self.use_prompt:
+        elif self.use_prompt and (self._library is not None or self.repo_id is not None):
+            # Without either the policy needs prompts of its own (policy.use_prompts); it says so if it has none.
             comp.update(self._inference_library(device))
         transition = dict(transition)
         transition[TransitionKey.COMPLEMENTARY_DATA] = comp
@@ -298,12 +312,7 @@ class ICRTPromptNormalizerStep(NormalizerProcessorStep):
         if self._cache is not None and self._cache[0] is first:
             comp.update(self._cache[1])
         else:
-            obs = {k[len(PROMPT):]: comp[k] for k in keys if k != f"{PROMPT}{ACTION}"}
-            sub = NormalizerProcessorStep.__call__(
-                self, create_transition(observation=obs or None, action=comp.get(f"{PROMPT}{ACTION}")))
-            done = {f"{PROMPT}{k}": v for k, v in (sub[TransitionKey.OBSERVATION] or {}).items()}
-            if sub[TransitionKey.ACTION] is not None:
-                done[f"{PROMPT}{ACTION}"] = sub[TransitionKey.ACTION]
+            done = self.normalize_prompts({k: comp[k] for k in keys})
             if PROMPT_INDEX not in comp:  # inference library: the same objects come back every call
                 self._cache = (first, done)
             comp.update(done)
@@ -311,10 +320,31 @@ class ICRTPromptNormalizerStep(NormalizerProcessorStep):
         transition[TransitionKey.COMPLEMENTARY_DATA] = comp
         return transition
 
+    def normalize_prompts(self, prompt: dict[str, Any]) -> dict[str, Any]:
+        """``prompt.*`` entries -> the same entries with every policy feature normalised (others are passed
+        through unchanged; nothing is cached)."""
+        keys = [k for k in prompt if k.startswith(PROMPT) and k[len(PROMPT):] in self.features]
+        obs = {k[len(PROMPT):]: prompt[k] for k in keys if k != f"{PROMPT}{ACTION}"}
+        sub = NormalizerProcessorStep.__call__(
+            self, create_transition(observation=obs or None, action=prompt.get(f"{PROMPT}{ACTION}")))
+        done = dict(prompt)
+        done.update({f"{PROMPT}{k}": v for k, v in (sub[TransitionKey.OBSERVATION] or {}).items()})
+        if sub[TransitionKey.ACTION] is not None:
+            done[f"{PROMPT}{ACTION}"] = sub[TransitionKey.ACTION]
+        return done
+
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
     ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
         return features
+
+
+def find_prompt_normalizer(preprocessor: PolicyProcessorPipeline) -> ICRTPromptNormalizerStep:
+    for step in preprocessor.steps:
+        if isinstance(step, ICRTPromptNormalizerStep):
+            return step
+    raise ValueError("this pre-processor has no icrt_histat_prompt_normalizer step; pass the pre-processor of an "
+                     "icrt_histat checkpoint (saved with it) or one built by make_icrt_histat_pre_post_processors")
 
 
 def find_context_step(preprocessor: PolicyProcessorPipeline) -> ICRTContextStep:
@@ -327,7 +357,11 @@ def find_context_step(preprocessor: PolicyProcessorPipeline) -> ICRTContextStep:
 
 def use_prompts(preprocessor: PolicyProcessorPipeline, *, dataset=None, episodes: list[int] | None = None,
                 prompts: list[PromptEpisode] | None = None, tasks: list[str] | None = None) -> None:
-    """Choose the inference prompts of an ``icrt_histat`` pre-processor.
+    """Choose the inference prompts an ``icrt_histat`` pre-processor attaches to every observation (low level).
+
+    The documented way to prompt a checkpoint with other demonstrations is the policy's own
+    :meth:`ICRTHistatPolicy.use_prompts` (``lerobot-eval --policy.prompt_dataset_root=...``); a policy given
+    prompts that way uses them instead of the ones set here.
 
     Either ``dataset`` (a local ``LeRobotDataset`` with the training features) and ``episodes`` (indices in
     it; default: the first few per task), or ``prompts`` (:class:`PromptEpisode` objects, unnormalised, as a
@@ -362,10 +396,10 @@ def make_icrt_histat_pre_post_processors(
 ]:
     s = make_default_policy_processor_steps(config, dataset_stats)
     check = ICRTObservationCheckStep(features={k: list(ft.shape) for k, ft in config.input_features.items()})
+    state_keys, image_keys = prompt_keys(config)
     context = ICRTContextStep(
         repo_id=config.prompt_dataset_repo_id, root=config.prompt_dataset_root,
-        state_keys=[k for k, ft in config.input_features.items() if ft.type is not FeatureType.VISUAL],
-        image_keys=sorted(config.image_features), action_offsets=list(config.action_delta_indices),
+        state_keys=state_keys, image_keys=image_keys, action_offsets=list(config.action_delta_indices),
         use_prompt=config.use_prompt, max_prompt_steps=config.max_prompt_steps, subsample=config.prompt_subsample,
         allow_same_episode=config.allow_same_episode_prompt, seed=config.seed,
         queries_per_prompt=config.queries_per_prompt,

@@ -1,0 +1,99 @@
+#!/usr/bin/env bash
+# `make demo-icl`: in-context imitation where only the prompt says what to do (CubeToZone, ManiSkill3, CPU).
+#   1. record expert demonstrations of the 6 training pairs, and prompt demonstrations of all 9 pairs on
+#      other seeds (other layouts) -- lerobot-histat-record, on every core
+#   2. train icrt_histat (HiST-AT) on the 6 training pairs -- lerobot-train
+#   3. lerobot-eval on a held-out pair with a prompt from the prompt dataset (what a user does)
+#   4. the table: right prompt / another pair's prompt / open-loop replay, trained vs held-out pairs, on test
+#      seeds (benchmarks/icl_table.py); DEMO_ICL_BASELINES=1 also trains and adds the BC-Transformer and oracle
+# The split and the seed ranges: lerobot_histat/envs/families/cube_to_zone.json. Knobs: DEMO_ICL_* below.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+EPISODES=${DEMO_ICL_EPISODES:-200}          # per training pair
+PROMPT_EPISODES=${DEMO_ICL_PROMPT_EPISODES:-5}  # per pair, all nine, other seeds
+STEPS=${DEMO_ICL_STEPS:-4000}
+BATCH=${DEMO_ICL_BATCH:-16}
+EVAL_EPISODES=${DEMO_ICL_EVAL_EPISODES:-50}  # per table cell
+SEEDS=${DEMO_ICL_SEEDS:-test}               # test | validation (choose settings on validation)
+DEVICE=${DEMO_DEVICE:-cpu}
+RECORD_WORKERS=${DEMO_ICL_RECORD_WORKERS:-0}  # 0 = every core
+BASELINES=${DEMO_ICL_BASELINES:-0}
+OUT=${DEMO_ICL_OUT:-outputs/demo_icl}
+EXTRA_TRAIN_ARGS=${DEMO_ICL_TRAIN_ARGS:-}
+
+export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled
+export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
+BIN=.venv/bin
+PY=$BIN/python
+mkdir -p "$OUT"
+T0=$SECONDS
+stage() { echo; echo "=== [$(date +%H:%M:%S)] $* ==="; STAGE_T0=$SECONDS; }
+done_stage() { echo "--- $1 took $((SECONDS - STAGE_T0)) s (total $((SECONDS - T0)) s)"; }
+split() { $PY -c "from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE as F; $1"; }
+
+TRAIN_TASKS=$(split "print(','.join(v.task for v in F.train))")
+ALL_TASKS=$(split "print(','.join(F.variants))")
+HELD_OUT=$(split "print(F.held_out[0].task)")
+HELD_OUT_TEXT=$(split "print(F.held_out[0].description)")
+TRAIN_SEED=$(split "print(F.seeds['train_demos'])")
+PROMPT_SEED=$(split "print(F.seeds['prompt_demos'])")
+EVAL_SEED=$(split "print(F.seeds['$SEEDS'] + 50000)")
+echo "training pairs: $TRAIN_TASKS"
+echo "held-out pairs: $(split "print(','.join(v.task for v in F.held_out))")"
+
+record() {  # record <root> <repo_id> <episodes> <seed> <tasks> [extra args]
+  local root=$1 repo=$2 n=$3 seed=$4 tasks=$5; shift 5
+  local first=${tasks%%,*} rest=${tasks#*,}
+  $BIN/lerobot-histat-record --env.type=maniskill --env.task="$first" --env.obs_type=state "--extra_tasks=[$rest]" \
+    --num_episodes="$n" --root="$root" --repo_id="$repo" --seed="$seed" --num_workers="$RECORD_WORKERS" "$@"
+}
+train() {  # train <out dir> <data root> <repo_id> [extra args]
+  local dir=$1 data=$2 repo=$3; shift 3
+  if [ -f "$dir/checkpoints/last/pretrained_model/model.safetensors" ] && [ -z "${DEMO_RETRAIN:-}" ]; then
+    echo "checkpoint exists in $dir; skipping training (DEMO_RETRAIN=1 trains again)"; return
+  fi
+  rm -rf "$dir"
+  # shellcheck disable=SC2086
+  $BIN/lerobot-train --policy.type=icrt_histat --policy.tokenizer.type=histat \
+    --dataset.repo_id="$repo" --dataset.root="$data" --policy.device="$DEVICE" --policy.push_to_hub=false \
+    --wandb.enable=false --batch_size="$BATCH" --steps="$STEPS" --save_freq="$STEPS" --log_freq=100 \
+    --num_workers=2 --output_dir="$dir" --job_name=demo_icl "$@" $EXTRA_TRAIN_ARGS 2>&1 | tee "$dir.log"
+}
+
+stage "1/4 record $EPISODES demos x 6 training pairs (seeds from $TRAIN_SEED) + $PROMPT_EPISODES prompt demos x 9 pairs (seeds from $PROMPT_SEED)"
+record "$OUT/data/train" local/icl_train "$EPISODES" "$TRAIN_SEED" "$TRAIN_TASKS"
+record "$OUT/data/prompts" local/icl_prompts "$PROMPT_EPISODES" "$PROMPT_SEED" "$ALL_TASKS"
+if [ "$BASELINES" = 1 ]; then  # the same episodes, with the pair's one-hots in the observation
+  record "$OUT/data/train_oracle" local/icl_train_oracle "$EPISODES" "$TRAIN_SEED" "$TRAIN_TASKS" --env.task_in_state=true
+fi
+done_stage record
+
+stage "2/4 train icrt_histat on the 6 training pairs, $STEPS steps, batch $BATCH"
+train "$OUT/train_icrt" "$OUT/data/train" local/icl_train
+if [ "$BASELINES" = 1 ]; then
+  train "$OUT/train_bc" "$OUT/data/train" local/icl_train --policy.use_prompt=false
+  train "$OUT/train_oracle" "$OUT/data/train_oracle" local/icl_train_oracle --policy.use_prompt=false
+fi
+done_stage train
+
+CKPT="$OUT/train_icrt/checkpoints/last/pretrained_model"
+stage "3/4 lerobot-eval on the held-out pair $HELD_OUT ('$HELD_OUT_TEXT'), prompt from $OUT/data/prompts"
+rm -rf "$OUT/eval_held_out"
+$BIN/lerobot-eval --policy.path="$CKPT" --env.type=maniskill --env.task="$HELD_OUT" --env.obs_type=state \
+  --policy.prompt_dataset_root="$OUT/data/prompts" --policy.prompt_dataset_repo_id=local/icl_prompts \
+  --eval.n_episodes=10 --eval.batch_size=10 --policy.device="$DEVICE" --output_dir="$OUT/eval_held_out" \
+  --seed="$EVAL_SEED"
+done_stage "lerobot-eval"
+
+stage "4/4 the table ($EVAL_EPISODES episodes per cell, $SEEDS seeds)"
+TABLE_ARGS=(--checkpoint "$CKPT" --prompt_root "$OUT/data/prompts" --episodes "$EVAL_EPISODES" --seeds "$SEEDS"
+            --work_dir "$OUT/table_$SEEDS" --out "$OUT/table_$SEEDS.json")
+if [ "$BASELINES" = 1 ]; then
+  TABLE_ARGS+=(--bc_checkpoint "$OUT/train_bc/checkpoints/last/pretrained_model"
+               --oracle_checkpoint "$OUT/train_oracle/checkpoints/last/pretrained_model")
+fi
+$PY benchmarks/icl_table.py "${TABLE_ARGS[@]}"
+done_stage table
+echo
+echo "=== demo-icl finished in $((SECONDS - T0)) s; checkpoint $CKPT; table $OUT/table_$SEEDS.md ==="

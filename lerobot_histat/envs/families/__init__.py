@@ -1,0 +1,5 @@
+"""Task families: many tasks on one scene, told apart only by the prompt demonstration (in-context imitation)."""
+
+from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE, TaskFamily, TaskVariant
+
+__all__ = ["CUBE_TO_ZONE", "TaskFamily", "TaskVariant"]

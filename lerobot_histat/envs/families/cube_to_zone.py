@@ -1,0 +1,107 @@
+"""The CubeToZone task family: which cube goes to which zone is said only by the prompt.
+
+Every episode shows three cubes (red, green, blue) and three flat target zones (yellow, purple, white), all
+randomly placed; a task is a (cube, zone) pair, so there are nine: ``CubeToZone-<cube>-<zone>-v1``, e.g.
+``CubeToZone-red-yellow-v1`` ("put the red cube in the yellow zone"). The scene's layout depends on the seed
+only, never on the pair, so two variants reset with the same seed give the same observation: a policy can
+learn the task only from its prompt (ICRT, Fu et al. 2024, made the same point with multi-task scenes).
+
+The train / held-out split and the seed ranges live in ``cube_to_zone.json`` beside this file, the one place
+the demo, the benchmarks and the tests read them from. This module imports no simulator.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cached_property
+from importlib import resources
+
+__all__ = ["CUBE_TO_ZONE", "TaskFamily", "TaskVariant"]
+
+
+@dataclass(frozen=True)
+class TaskVariant:
+    """One (cube, zone) pair of a family."""
+
+    family: str
+    cube: str
+    zone: str
+
+    @property
+    def task(self) -> str:
+        """The env task id, ``--env.task=<this>``."""
+        return f"{self.family}-{self.cube}-{self.zone}-v1"
+
+    @property
+    def description(self) -> str:
+        """The task text a dataset episode carries (and lerobot-eval hands the policy)."""
+        return f"put the {self.cube} cube in the {self.zone} zone"
+
+
+@dataclass(frozen=True)
+class TaskFamily:
+    """Names, split and seed ranges of a family, read from its JSON file."""
+
+    name: str
+    cubes: tuple[str, ...]
+    zones: tuple[str, ...]
+    train_pairs: tuple[tuple[str, str], ...]
+    held_out_pairs: tuple[tuple[str, str], ...]
+    seeds: dict[str, int]
+
+    @classmethod
+    def from_json(cls, filename: str) -> TaskFamily:
+        spec = json.loads(resources.files(__package__).joinpath(filename).read_text())
+        fam = cls(
+            name=spec["family"], cubes=tuple(spec["cubes"]), zones=tuple(spec["zones"]),
+            train_pairs=tuple(tuple(p) for p in spec["train"]),
+            held_out_pairs=tuple(tuple(p) for p in spec["held_out"]), seeds=dict(spec["seeds"]),
+        )
+        fam.check()
+        return fam
+
+    def check(self) -> None:
+        """The split must cover every pair once, and training must show every cube and every zone."""
+        every = set(self.variants_pairs())
+        train, held = set(self.train_pairs), set(self.held_out_pairs)
+        if train & held or train | held != every:
+            raise ValueError(f"{self.name}: train and held-out pairs must split the {len(every)} pairs, got "
+                             f"train={sorted(train)} held_out={sorted(held)}")
+        if {c for c, _ in train} != set(self.cubes) or {z for _, z in train} != set(self.zones):
+            raise ValueError(f"{self.name}: every cube and every zone must appear in a training pair")
+
+    @cached_property
+    def variants(self) -> dict[str, TaskVariant]:
+        """Task id -> variant, for all pairs."""
+        out = {}
+        for c in self.cubes:
+            for z in self.zones:
+                v = TaskVariant(self.name, c, z)
+                out[v.task] = v
+        return out
+
+    def variants_pairs(self) -> list[tuple[str, str]]:
+        """Every (cube, zone) pair, cubes first."""
+        return [(c, z) for c in self.cubes for z in self.zones]
+
+    def variant(self, cube: str, zone: str) -> TaskVariant:
+        return self.variants[TaskVariant(self.name, cube, zone).task]
+
+    @property
+    def train(self) -> list[TaskVariant]:
+        return [self.variant(c, z) for c, z in self.train_pairs]
+
+    @property
+    def held_out(self) -> list[TaskVariant]:
+        return [self.variant(c, z) for c, z in self.held_out_pairs]
+
+    def by_description(self, text: str) -> TaskVariant:
+        for v in self.variants.values():
+            if v.description == text.strip():
+                return v
+        raise KeyError(f"{text!r} is not a {self.name} task; the tasks are "
+                       f"{[v.description for v in self.variants.values()]}")
+
+
+CUBE_TO_ZONE = TaskFamily.from_json("cube_to_zone.json")
