@@ -58,6 +58,8 @@ def parse_args(argv):
     p.add_argument("--prompt_root", required=True, help="LeRobotDataset of prompt demonstrations of all 9 pairs")
     p.add_argument("--prompt_repo_id", default="local/icl_prompts")
     p.add_argument("--rows", default="right_prompt,other_prompt,bc,oracle,replay")
+    p.add_argument("--columns", default="trained,held_out",
+                   help="which columns to measure now (two processes can share a --work_dir, one column each)")
     p.add_argument("--episodes", type=int, default=50, help="episodes per cell (at least)")
     p.add_argument("--seeds", choices=("test", "validation"), default="test")
     p.add_argument("--batch_size", type=int, default=10)
@@ -175,11 +177,14 @@ def main(argv=None) -> int:
     if a.oracle_checkpoint:
         models["oracle"] = load(a.oracle_checkpoint)
     cells, timing = {}, {}
+    measure_now = [c.strip() for c in a.columns.split(",") if c.strip()]
     for row in rows:
         for col in COLUMNS:
             if row == "oracle" and col == "held_out":
                 continue  # the oracle never saw a held-out pair's id
             path = work / f"{row}_{col}.json"
+            if not path.exists() and col not in measure_now:
+                continue
             if path.exists():
                 outcomes = [EpisodeOutcome(**o) for o in json.loads(path.read_text())["episodes"]]
             else:

@@ -13,6 +13,9 @@ cd "$(dirname "$0")/.."
 EPISODES=${DEMO_ICL_EPISODES:-200}          # per training pair
 PROMPT_EPISODES=${DEMO_ICL_PROMPT_EPISODES:-5}  # per pair, all nine, other seeds
 STEPS=${DEMO_ICL_STEPS:-4000}
+# Prompt frames, evenly spaced over the demonstration (first and last kept); 48 = the policy default, which
+# holds a whole CubeToZone demonstration (about 47 steps). 16 costs about half per training step.
+PROMPT_STEPS=${DEMO_ICL_PROMPT_STEPS:-48}
 BATCH=${DEMO_ICL_BATCH:-16}
 EVAL_EPISODES=${DEMO_ICL_EVAL_EPISODES:-50}  # per table cell
 SEEDS=${DEMO_ICL_SEEDS:-test}               # test | validation (choose settings on validation)
@@ -58,7 +61,8 @@ train() {  # train <out dir> <data root> <repo_id> [extra args]
   $BIN/lerobot-train --policy.type=icrt_histat --policy.tokenizer.type=histat \
     --dataset.repo_id="$repo" --dataset.root="$data" --policy.device="$DEVICE" --policy.push_to_hub=false \
     --wandb.enable=false --batch_size="$BATCH" --steps="$STEPS" --save_freq="$STEPS" --log_freq=100 \
-    --num_workers=2 --output_dir="$dir" --job_name=demo_icl "$@" $EXTRA_TRAIN_ARGS 2>&1 | tee "$dir.log"
+    --num_workers=2 --output_dir="$dir" --job_name=demo_icl --policy.max_prompt_steps="$PROMPT_STEPS" "$@" \
+    $EXTRA_TRAIN_ARGS 2>&1 | tee "$dir.log"
 }
 
 stage "1/4 record $EPISODES demos x 6 training pairs (seeds from $TRAIN_SEED) + $PROMPT_EPISODES prompt demos x 9 pairs (seeds from $PROMPT_SEED)"
