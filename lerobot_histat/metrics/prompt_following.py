@@ -25,10 +25,11 @@ import numpy as np
 import torch
 
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE, TaskVariant
+from lerobot_histat.experts.evaluate import wilson_interval
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["EpisodeOutcome", "run_prompted_episodes", "replay_prompts", "summarise", "wilson_interval"]
+__all__ = ["EpisodeOutcome", "run_prompted_episodes", "replay_prompts", "summarise", "other_pair"]
 
 
 @dataclass
@@ -48,16 +49,6 @@ class EpisodeOutcome:
     @property
     def followed_prompt(self) -> bool:
         return self.prompt_task is not None and self.placed == self.prompt_task
-
-
-def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of k successes in n trials."""
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * ((p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def _first_placed(placed: np.ndarray) -> str | None:
@@ -156,7 +147,7 @@ def summarise(outcomes: list[EpisodeOutcome]) -> dict:
     for name, k in (("did_env_task", sum(o.did_env_task for o in outcomes)),
                     ("followed_prompt", sum(o.followed_prompt for o in outcomes)),
                     ("placed_nothing", sum(o.placed is None for o in outcomes))):
-        lo, hi = wilson_interval(k, n)
+        lo, hi = wilson_interval(k, n) if n else (0.0, 1.0)
         res[name] = {"k": k, "rate": k / n if n else 0.0, "ci95": [lo, hi]}
     return res
 
