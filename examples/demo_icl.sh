@@ -69,7 +69,8 @@ stage "1/4 record $EPISODES demos x 6 training pairs (seeds from $TRAIN_SEED) + 
 record "$OUT/data/train" local/icl_train "$EPISODES" "$TRAIN_SEED" "$TRAIN_TASKS"
 record "$OUT/data/prompts" local/icl_prompts "$PROMPT_EPISODES" "$PROMPT_SEED" "$ALL_TASKS"
 if [ "$BASELINES" = 1 ]; then  # the same episodes, with the pair's one-hots in the observation
-  record "$OUT/data/train_oracle" local/icl_train_oracle "$EPISODES" "$TRAIN_SEED" "$TRAIN_TASKS" --env.task_in_state=true
+  $PY benchmarks/icl_oracle_data.py --src "$OUT/data/train" --src_repo_id local/icl_train \
+    --dst "$OUT/data/train_oracle" --dst_repo_id local/icl_train_oracle
 fi
 done_stage record
 
