@@ -23,12 +23,6 @@ from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
 ENV = "observation.environment_state"
 
 
-def one_hots(description: str) -> np.ndarray:
-    v = CUBE_TO_ZONE.by_description(description)
-    return np.concatenate([np.eye(3, dtype=np.float32)[CUBE_TO_ZONE.cubes.index(v.cube)],
-                           np.eye(3, dtype=np.float32)[CUBE_TO_ZONE.zones.index(v.zone)]])
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--src", required=True)
@@ -47,9 +41,8 @@ def main(argv=None) -> int:
     features = {k: dict(v) for k, v in src.meta.features.items()
                 if k not in ("timestamp", "frame_index", "episode_index", "index", "task_index")}
     names = list((features[ENV].get("names") or [f"env_{i}" for i in range(features[ENV]["shape"][0])]))
-    features[ENV]["shape"] = (features[ENV]["shape"][0] + 6,)
-    features[ENV]["names"] = names + [f"task_cube_{c}" for c in CUBE_TO_ZONE.cubes] + [
-        f"task_zone_{z}" for z in CUBE_TO_ZONE.zones]
+    features[ENV]["shape"] = (features[ENV]["shape"][0] + len(CUBE_TO_ZONE.one_hot_names),)
+    features[ENV]["names"] = names + CUBE_TO_ZONE.one_hot_names
     dst = LeRobotDataset.create(a.dst_repo_id, fps=src.meta.fps, features=features, root=dst_root,
                                 robot_type=src.meta.robot_type, use_videos=False)
     cols = src.hf_dataset.with_format("numpy")[:]
@@ -58,7 +51,7 @@ def main(argv=None) -> int:
     for e in tqdm(range(src.meta.total_episodes), desc="episodes"):
         start, end = int(eps["dataset_from_index"][e]), int(eps["dataset_to_index"][e])
         task = str(eps["tasks"][e][0])
-        hot = one_hots(task)
+        hot = CUBE_TO_ZONE.one_hots(CUBE_TO_ZONE.by_description(task))
         for i in range(start, end):
             frame = {k: np.asarray(cols[k][i], dtype=np.float32) for k in keys}
             frame[ENV] = np.concatenate([np.asarray(cols[ENV][i], dtype=np.float32), hot])

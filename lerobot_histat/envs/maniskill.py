@@ -216,7 +216,7 @@ class ManiSkillEnvConfig(SimEnvConfigMixin, EnvConfig):
 
     @property
     def env_state_dim(self) -> int:
-        extra = len(CUBE_TO_ZONE.cubes) + len(CUBE_TO_ZONE.zones) if self.task_in_state else 0
+        extra = len(CUBE_TO_ZONE.one_hot_names) if self.task_in_state else 0
         return sum(n for _, n in TASKS[self.task].state_blocks) + extra
 
     @property
@@ -288,8 +288,7 @@ class ManiSkillLeRobotEnv(SimEnv):
         self.environment_state_names = environment_state_names(cfg.task)
         self.variant = TASKS[cfg.task].variant
         if cfg.task_in_state:
-            self.environment_state_names += [f"task_cube_{c}" for c in CUBE_TO_ZONE.cubes] + [
-                f"task_zone_{z}" for z in CUBE_TO_ZONE.zones]
+            self.environment_state_names += CUBE_TO_ZONE.one_hot_names
         self.action_names = action_names(cfg.control_mode)
 
     @staticmethod
@@ -366,8 +365,7 @@ class ManiSkillLeRobotEnv(SimEnv):
         if self.variant is not None:
             env_state = [s["cube_poses"].reshape(-1), s["zone_pos"].reshape(-1)]
             if self.cfg.task_in_state:
-                env_state += [np.eye(3, dtype=np.float32)[CUBE_TO_ZONE.cubes.index(self.variant.cube)],
-                              np.eye(3, dtype=np.float32)[CUBE_TO_ZONE.zones.index(self.variant.zone)]]
+                env_state.append(CUBE_TO_ZONE.one_hots(self.variant))
         elif self.task == "StackCube-v1":
             env_state = [s["cube_pos"], s["cube_quat"], s["target_cube_pos"], s["target_cube_quat"]]
         else:

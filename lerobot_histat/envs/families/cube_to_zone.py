@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
 
+import numpy as np
+
 __all__ = ["CUBE_TO_ZONE", "TaskFamily", "TaskVariant"]
 
 
@@ -80,6 +82,16 @@ class TaskFamily:
                 v = TaskVariant(self.name, c, z)
                 out[v.task] = v
         return out
+
+    @property
+    def one_hot_names(self) -> list[str]:
+        """Names of :meth:`one_hots`' values: ``task_cube_<cube>``..., then ``task_zone_<zone>``..."""
+        return [f"task_cube_{c}" for c in self.cubes] + [f"task_zone_{z}" for z in self.zones]
+
+    def one_hots(self, variant: TaskVariant) -> np.ndarray:
+        """The pair said in numbers (the oracle's observation): cube one-hot, then zone one-hot (float32)."""
+        return np.concatenate([np.eye(len(self.cubes), dtype=np.float32)[self.cubes.index(variant.cube)],
+                               np.eye(len(self.zones), dtype=np.float32)[self.zones.index(variant.zone)]])
 
     def variants_pairs(self) -> list[tuple[str, str]]:
         """Every (cube, zone) pair, cubes first."""

@@ -339,20 +339,24 @@ class ICRTPromptNormalizerStep(NormalizerProcessorStep):
         return features
 
 
-def find_prompt_normalizer(preprocessor: PolicyProcessorPipeline) -> ICRTPromptNormalizerStep:
+def _find_step(preprocessor: PolicyProcessorPipeline, cls: type, name: str, fix: str):
+    """The pipeline's step of class ``cls`` (registered as ``name``), or an error saying how to get one."""
     for step in preprocessor.steps:
-        if isinstance(step, ICRTPromptNormalizerStep):
+        if isinstance(step, cls):
             return step
-    raise ValueError("this pre-processor has no icrt_histat_prompt_normalizer step; pass the pre-processor of an "
-                     "icrt_histat checkpoint (saved with it) or one built by make_icrt_histat_pre_post_processors")
+    raise ValueError(f"this pre-processor has no {name} step; {fix}")
+
+
+def find_prompt_normalizer(preprocessor: PolicyProcessorPipeline) -> ICRTPromptNormalizerStep:
+    return _find_step(preprocessor, ICRTPromptNormalizerStep, "icrt_histat_prompt_normalizer",
+                      "pass the pre-processor of an icrt_histat checkpoint (saved with it) or one built by "
+                      "make_icrt_histat_pre_post_processors")
 
 
 def find_context_step(preprocessor: PolicyProcessorPipeline) -> ICRTContextStep:
-    for step in preprocessor.steps:
-        if isinstance(step, ICRTContextStep):
-            return step
-    raise ValueError("this pre-processor has no icrt_histat_context step; build it with "
-                     "make_icrt_histat_pre_post_processors (or load an icrt_histat checkpoint's processors)")
+    return _find_step(preprocessor, ICRTContextStep, "icrt_histat_context",
+                      "build it with make_icrt_histat_pre_post_processors (or load an icrt_histat checkpoint's "
+                      "processors)")
 
 
 def use_prompts(preprocessor: PolicyProcessorPipeline, *, dataset=None, episodes: list[int] | None = None,
