@@ -1,7 +1,7 @@
 """The oracle baseline's data: a CubeToZone dataset with the pair's one-hots appended to the environment state.
 
 The oracle of the in-context table sees the task in its observation (``--env.task_in_state=true`` at
-evaluation: cube one-hot (3) then zone one-hot (3) after the 30 object values). Re-simulating the recording
+evaluation: cube one-hot (3) then zone one-hot (3) after the 48 object values). Re-simulating the recording
 with that option would give the same trajectories (the experts read privileged state, not the observation),
 so this copies the recorded episodes and appends the one-hots of each episode's task instead.
 

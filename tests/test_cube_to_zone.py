@@ -42,7 +42,7 @@ def test_split_holds_out_three_pairs_and_trains_on_every_cube_and_zone():
 
 def test_task_in_state_is_only_for_the_family():
     cfg = ManiSkillEnvConfig(task="CubeToZone-blue-white-v1", task_in_state=True)
-    assert cfg.features["environment_state"].shape == (36,)
+    assert cfg.features["environment_state"].shape == (54,)
     with pytest.raises(ValueError, match="task_in_state"):
         ManiSkillEnvConfig(task="PickCube-v1", task_in_state=True)
 

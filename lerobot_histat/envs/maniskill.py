@@ -26,9 +26,9 @@ Observation layout (all float32):
 * ``agent_pos`` (16): Panda joint positions (7 arm + 2 finger) then TCP position (3) and TCP
   quaternion (4, wxyz), in the world frame.
 * ``environment_state``: PickCube / PushCube (10) = cube position (3), cube quaternion (4, wxyz), goal
-  position (3); StackCube (14) = red cube pose (7) then green cube pose (7); CubeToZone (30) = red, green,
-  blue cube poses (7 each) then yellow, purple, white zone centres (3 each), the same layout for all nine
-  tasks (``--env.task_in_state=true`` appends the task's cube and zone one-hots (6): the oracle baseline).
+  position (3); StackCube (14) = red cube pose (7) then green cube pose (7); CubeToZone (48) = red, green,
+  blue cube poses (7 each), yellow, purple, white zone centres (3 each), then the offsets from the TCP to
+  each cube and to each zone centre (3 each), the same layout for all nine tasks (``--env.task_in_state=true`` appends the task's cube and zone one-hots (6): the oracle baseline).
 * ``pixels/<camera>``: uint8 HxWx3 RGB at ``observation_height x observation_width``.
 * ``pixels/<camera>_depth`` (when ``use_depth``): uint8 HxWx3, the camera's z-depth in metres mapped
   linearly from ``[0, depth_max_m]`` to ``[0, 255]`` (farther than ``depth_max_m`` saturates at 255) and
@@ -89,9 +89,13 @@ TASKS: dict[str, ManiSkillTask] = {
         default_episode_length=200,
     ),
 }
-# The in-context family: nine tasks on one scene, the same observation for all from a seed.
-CUBE_TO_ZONE_BLOCKS = tuple((f"{c}_cube_pose", 7) for c in CUBE_TO_ZONE.cubes) + tuple(
-    (f"{z}_zone_pos", 3) for z in CUBE_TO_ZONE.zones)
+# The in-context family: nine tasks on one scene, the same observation for all from a seed. After the
+# absolute poses come the gripper-to-object offsets (as ManiSkill's own ``tcp_to_obj_pos``): which cube
+# the gripper is at, and which zone it is over, then read off one block instead of a difference of two.
+CUBE_TO_ZONE_BLOCKS = (tuple((f"{c}_cube_pose", 7) for c in CUBE_TO_ZONE.cubes)
+                       + tuple((f"{z}_zone_pos", 3) for z in CUBE_TO_ZONE.zones)
+                       + tuple((f"tcp_to_{c}_cube", 3) for c in CUBE_TO_ZONE.cubes)
+                       + tuple((f"tcp_to_{z}_zone", 3) for z in CUBE_TO_ZONE.zones))
 for _v in CUBE_TO_ZONE.variants.values():
     TASKS[_v.task] = ManiSkillTask(
         description=_v.description, state_blocks=CUBE_TO_ZONE_BLOCKS, default_episode_length=100,
@@ -363,7 +367,9 @@ class ManiSkillLeRobotEnv(SimEnv):
         s = self.privileged_state()
         agent_pos = np.concatenate([s["qpos"], s["tcp_pos"], s["tcp_quat"]]).astype(np.float32)
         if self.variant is not None:
-            env_state = [s["cube_poses"].reshape(-1), s["zone_pos"].reshape(-1)]
+            tcp = s["tcp_pos"][None]
+            env_state = [s["cube_poses"].reshape(-1), s["zone_pos"].reshape(-1),
+                         (s["cube_poses"][:, :3] - tcp).reshape(-1), (s["zone_pos"] - tcp).reshape(-1)]
             if self.cfg.task_in_state:
                 env_state.append(CUBE_TO_ZONE.one_hots(self.variant))
         elif self.task == "StackCube-v1":
