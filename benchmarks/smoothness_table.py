@@ -32,7 +32,6 @@ Writes ``results/smoothness.json`` and ``results/smoothness.md`` (``--checkpoint
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import logging
 import os
@@ -46,12 +45,13 @@ from _machine import cpu_model  # benchmarks/_machine.py (the script's own folde
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 
-import draccus  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from lerobot_histat.metrics import least_energy_smoothness, tokenizer_latents  # noqa: E402
+from lerobot_histat.metrics import least_energy_smoothness  # noqa: E402
+from lerobot_histat.metrics.smoothness import normalised_dataset_actions, score_tokenizer  # noqa: E402
 from lerobot_histat.tokenizers import REGISTRY, TokenizerConfig, make_tokenizer  # noqa: E402
+from lerobot_histat.tokenizers.checkpoint import load_policy_tokenizer  # noqa: E402
 
 logger = logging.getLogger("smoothness_table")
 REPO = Path(__file__).resolve().parents[1]
@@ -64,24 +64,10 @@ PAPER = {"mlp": 5.71, "bin": 12.57, "fast": 5.67, "vq": 4.79, "lfq": 2.34, "lipv
 
 # -- data ---------------------------------------------------------------------------------------------
 def load_actions(root: Path, repo_id: str) -> dict[str, np.ndarray]:
-    """All actions of a LeRobotDataset, normalised with its mean/std, in dataset order, with
-    ``episode_index``, ``frame_index`` and each row's episode length."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    if not (root / "meta" / "info.json").is_file():
-        raise SystemExit(f"no LeRobotDataset at {root} (meta/info.json missing); pass --root and --repo-id "
-                         "of a recorded dataset (lerobot-histat-record writes one)")
-    ds = LeRobotDataset(repo_id, root=root)
-    cols = ds.hf_dataset.with_format("numpy")
-    actions = np.stack(cols["action"]).astype(np.float32)
-    ep = np.asarray(cols["episode_index"], dtype=np.int64)
-    frame = np.asarray(cols["frame_index"], dtype=np.int64)
-    stats = ds.meta.stats["action"]
-    mean, std = np.asarray(stats["mean"], np.float32), np.asarray(stats["std"], np.float32)
-    std = np.where(std < 1e-8, 1.0, std)  # a constant dimension stays 0 instead of dividing by zero
-    _, inverse, counts = np.unique(ep, return_inverse=True, return_counts=True)
-    return {"actions": (actions - mean) / std, "episode_index": ep, "frame_index": frame,
-            "episode_length": counts[inverse], "fps": ds.fps, "n_episodes": int(len(counts))}
+    try:
+        return normalised_dataset_actions(root, repo_id)
+    except FileNotFoundError as e:
+        raise SystemExit(str(e)) from None
 
 
 class WindowSampler:
@@ -138,57 +124,17 @@ def build_standalone(name: str, data: dict, args: argparse.Namespace) -> tuple[o
     return tok, info
 
 
-def tokenizer_config_from_policy(entry: dict) -> TokenizerConfig:
-    """The tokenizer config of a policy's ``config.json`` entry. Fields the tokenizer no longer has
-    (``seq_len`` of per-action tokenizers, saved before it was removed) are dropped with a warning."""
-    if "type" not in entry or entry["type"] not in REGISTRY:
-        raise SystemExit(f"config.json 'tokenizer' entry has type {entry.get('type')!r}; known: {sorted(REGISTRY)}")
-    cls = TokenizerConfig.get_choice_class(entry["type"])
-    known = {f.name for f in dataclasses.fields(cls)}
-    dropped = sorted(set(entry) - known - {"type"})
-    if dropped:
-        logger.warning("tokenizer %s: ignoring saved fields %s (no longer options of this tokenizer)",
-                       entry["type"], dropped)
-    return draccus.decode(cls, {k: v for k, v in entry.items() if k in known})
-
-
 def load_from_checkpoint(path: Path) -> tuple[object, dict]:
-    """Tokenizer of a policy checkpoint: ``config.json``'s ``tokenizer`` entry and the weights of the
-    policy's ``tokenizer.`` submodule in ``model.safetensors``."""
-    from safetensors.torch import load_file
-
-    folder = path.parent if path.suffix == ".safetensors" else path
-    weights = path if path.suffix == ".safetensors" else folder / "model.safetensors"
-    cfg_path = folder / "config.json"
-    if not weights.is_file() or not cfg_path.is_file():
-        raise SystemExit(f"--checkpoint {path}: need {weights} and {cfg_path} (a policy's pretrained_model folder)")
-    entry = json.loads(cfg_path.read_text()).get("tokenizer")
-    if not isinstance(entry, dict):
-        raise SystemExit(f"{cfg_path} has no 'tokenizer' entry: not a policy with an action tokenizer")
-    tok = make_tokenizer(tokenizer_config_from_policy(entry))
-    state = load_file(str(weights))
-    # The submodule may sit under any parent (``model.tokenizer.``, ``action_encoder.tokenizer.``).
-    prefixes = {k[: k.index("tokenizer.") + len("tokenizer.")] for k in state
-                if k.startswith("tokenizer.") or ".tokenizer." in k}
-    if len(prefixes) != 1:
-        raise SystemExit(f"{weights}: expected the keys of exactly one 'tokenizer.' submodule, found prefixes "
-                         f"{sorted(prefixes) or 'none'}")
-    prefix = prefixes.pop()
-    tok.load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}, strict=True)
+    """Tokenizer of a policy checkpoint (:func:`lerobot_histat.tokenizers.checkpoint.load_policy_tokenizer`)."""
+    try:
+        tok, prefix = load_policy_tokenizer(path)
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"--checkpoint {e}") from None
     return tok, {"mode": "checkpoint", "checkpoint": str(path), "state_prefix": prefix,
                  "scored": "tokenizer of the trained policy"}
 
 
 # -- report -------------------------------------------------------------------------------------------
-def score(tok, data: dict, n: int) -> tuple[float, int]:
-    """Smoothness of the first ``n`` actions' embeddings, and how many distinct embeddings they have
-    (a tokenizer that maps everything to one code scores 0: the count says when that happened)."""
-    ts = torch.from_numpy(data["frame_index"] / np.maximum(data["episode_length"] - 1, 1)).float()
-    z, seg = tokenizer_latents(tok, torch.from_numpy(data["actions"]), torch.from_numpy(data["episode_index"]),
-                               n=n, timestamps=ts)
-    return least_energy_smoothness(z, seg), int(torch.unique(z, dim=0).shape[0])
-
-
 def markdown(rows: list[dict], ref: float, meta: dict) -> str:
     lines = [
         "# Latent smoothness (least-energy score, lower is smoother)",
@@ -198,13 +144,14 @@ def markdown(rows: list[dict], ref: float, meta: dict) -> str:
         "(`lerobot_histat.metrics.smoothness`). The paper's numbers are on RoboCasa with a formula it "
         "does not give: compare the order, not the values.",
         "",
-        "| tokenizer | ours | paper | distinct embeddings | scored |",
-        "|---|---:|---:|---:|---|",
+        "| tokenizer | ours (normalised) | LipVQ-VAE form (sum, unnormalised) | paper | distinct embeddings | scored |",
+        "|---|---:|---:|---:|---:|---|",
     ]
     for r in rows:
         paper = "" if r.get("paper") is None else f"{r['paper']:.2f}"
-        lines.append(f"| {r['label']} | {r['smoothness']:.3f} | {paper} | {r['distinct_embeddings']} | {r['scored']} |")
-    lines += [f"| (normalised actions themselves) | {ref:.3f} | | | reference |", "",
+        lines.append(f"| {r['label']} | {r['smoothness']:.3f} | {r['smoothness_lipvq_form']:.4g} | {paper} | "
+                     f"{r['distinct_embeddings']} | {r['scored']} |")
+    lines += [f"| (normalised actions themselves) | {ref:.3f} | | | | reference |", "",
               f"Command: `{meta['command']}`; {meta['settings']}.", ""]
     return "\n".join(lines)
 
@@ -256,10 +203,11 @@ def main(argv: list[str] | None = None) -> int:
         logger.info("%s: building", label)
         tok, info = build()
         kind = tok.config.type
-        s, distinct = score(tok, data, n)
+        scores = score_tokenizer(tok, data, n)
+        s = scores["least_energy"]
         rows.append({"label": label if checkpoints else LABELS[kind], "type": kind, "smoothness": s,
-                     "paper": PAPER.get(kind), "distinct_embeddings": distinct, "embedding_dim": tok.embedding_dim,
-                     **info})
+                     "smoothness_lipvq_form": scores["lipvq"], "paper": PAPER.get(kind),
+                     "distinct_embeddings": scores["distinct_latents"], "embedding_dim": tok.embedding_dim, **info})
         logger.info("%s: smoothness %.4f", label, s)
 
     settings = (f"standalone training: {args.steps} steps, batch {args.batch} x {args.seq_len} actions, AdamW "
@@ -287,8 +235,9 @@ def main(argv: list[str] | None = None) -> int:
         "settings": {"steps": args.steps, "batch": args.batch, "seq_len": args.seq_len, "seed": args.seed,
                      "optimizer": "AdamW(lr=1e-3, weight_decay=1e-4)", "mode": "checkpoint" if checkpoints
                      else "standalone"},
-        "metric": "lerobot_histat.metrics.least_energy_smoothness: sum ||z[t+1] - 2 z[t] + z[t-1]||^2 / "
-                  "sum ||z[t] - mean(z)||^2 per episode; 0 = straight constant-speed path, <= 16",
+        "metric": "smoothness: lerobot_histat.metrics.least_energy_smoothness: sum ||z[t+1] - 2 z[t] + z[t-1]||^2 / "
+                  "sum ||z[t] - mean(z)||^2 per episode; 0 = straight constant-speed path, <= 16. "
+                  "smoothness_lipvq_form: lipvq_smoothness, the numerator alone (LipVQ-VAE's smoothness.py)",
         "reference_actions_smoothness": ref,
         "paper": {"dataset": "RoboCasa, 500 action latents", "values": PAPER},
         "tokenizers": rows,

@@ -98,3 +98,21 @@ def test_tokenizer_smoothness_runs_on_histat():
     assert score == pytest.approx(least_energy_smoothness(emb, ep[:100]), rel=1e-9)
     tok.train()
     assert tok.training  # restores the mode it found
+
+
+def test_lipvq_form_is_the_unnormalised_second_difference_energy():
+    """LipVQ-VAE's form: sum ||z[t+1] - 2 z[t] + z[t-1]||^2 per episode, scale-dependent, never bridged."""
+    from lerobot_histat.metrics import lipvq_smoothness
+
+    z = torch.tensor([[0.0], [1.0], [4.0], [9.0]])  # t^2: second difference 2 everywhere
+    assert lipvq_smoothness(z) == pytest.approx(2 * 2.0**2)
+    assert lipvq_smoothness(3 * z) == pytest.approx(9 * lipvq_smoothness(z))  # no normalisation
+    line = torch.linspace(0, 1, 50)[:, None] * torch.randn(1, 4)
+    assert lipvq_smoothness(line) == pytest.approx(0.0, abs=1e-10)
+    # two straight episodes joined by a jump: zero when the boundary is not bridged
+    two = torch.cat([line, line + 5.0])
+    ep = torch.cat([torch.zeros(50), torch.ones(50)]).long()
+    assert lipvq_smoothness(two, ep) == pytest.approx(0.0, abs=1e-10)
+    assert lipvq_smoothness(two) > 1.0
+    with pytest.raises(ValueError, match="at least 3"):
+        lipvq_smoothness(torch.zeros(2, 3))

@@ -2,7 +2,7 @@
 ``lerobot-eval --policy.prompt_dataset_root=...``), and the errors when a prompt option cannot be honoured.
 
 The checkpoint is tiny (d_model 32, one layer, untrained) and has ManiSkill CubeToZone's feature shapes
-(``observation.state`` 16, ``observation.environment_state`` 30, ``action`` 7), trained-on tasks "reach goal 0"
+(``observation.state`` 16, ``observation.environment_state`` 48, ``action`` 7), trained-on tasks "reach goal 0"
 and "reach goal 1"; the foreign datasets hold tasks it never saw.
 """
 
@@ -23,7 +23,7 @@ from lerobot_histat.policies.icrt_histat import ICRTHistatConfig, ICRTHistatPoli
 from synthetic_data import write_synthetic_dataset, write_task_dataset
 
 STATE, ENV = "observation.state", "observation.environment_state"
-DIMS = dict(state_dim=16, env_state_dim=30, action_dim=7, camera=None)
+DIMS = dict(state_dim=16, env_state_dim=48, action_dim=7, camera=None)
 CUBE_TASK = "put the red cube in the white zone"  # CubeToZone-red-white-v1, a held-out pair
 
 
@@ -72,7 +72,7 @@ def _load(ckpt, **overrides):
 
 def _obs(task: str, t: int = 0) -> dict:
     g = torch.Generator().manual_seed(t)
-    return {STATE: torch.randn(1, 16, generator=g), ENV: torch.randn(1, 30, generator=g), "task": [task]}
+    return {STATE: torch.randn(1, 16, generator=g), ENV: torch.randn(1, 48, generator=g), "task": [task]}
 
 
 def _rollout(policy, pre, task: str, steps: int = 3) -> torch.Tensor:

@@ -36,6 +36,12 @@ Properties:
   path alternating between two points at every step.
 
 Lower is smoother.
+
+:func:`lipvq_smoothness` is the other form, the one of LipVQ-VAE's public ``smoothness.py`` (the prior
+work the paper builds on, whose table the paper's Table IX extends): the plain energy
+``sum_e sum_t ||z_{t+1} - 2 z_t + z_{t-1}||^2``, not normalised. It grows with the latents' scale and with
+``N``, and a latent collapsed to one code scores 0, so compare it only between tokenizers scored on the
+same actions, and read it next to :func:`least_energy_smoothness` and the number of distinct latents.
 """
 
 from __future__ import annotations
@@ -74,6 +80,22 @@ def least_energy_smoothness(latents: Tensor, episode_index: Tensor | None = None
     ``episode_index`` ``(N,)`` splits the rows into episodes so differences never bridge two
     episodes (segments shorter than 3 rows contribute nothing).
     """
+    z = _checked(latents)
+    energy = spread = 0.0
+    for start, end in _segments(z.shape[0], episode_index):
+        e, v = _energy_terms(z[start:end])
+        energy, spread = energy + e, spread + v
+    return 0.0 if spread == 0.0 else energy / spread
+
+
+def lipvq_smoothness(latents: Tensor, episode_index: Tensor | None = None) -> float:
+    """LipVQ-VAE's smoothness (module docstring): ``sum ||z_{t+1} - 2 z_t + z_{t-1}||^2`` over the
+    trajectory ``(N, D)``, per episode segment, unnormalised; lower is smoother."""
+    z = _checked(latents)
+    return float(sum(_energy_terms(z[a:b])[0] for a, b in _segments(z.shape[0], episode_index)))
+
+
+def _checked(latents: Tensor) -> Tensor:
     if not isinstance(latents, Tensor) or latents.ndim != 2:
         shape = tuple(latents.shape) if isinstance(latents, Tensor) else type(latents).__name__
         raise ValueError(f"latents must be a (N, D) tensor, one latent per time step, got {shape}; "
@@ -83,11 +105,7 @@ def least_energy_smoothness(latents: Tensor, episode_index: Tensor | None = None
     z = latents.detach().double()
     if not torch.isfinite(z).all():
         raise ValueError("latents contain NaN or inf")
-    energy = spread = 0.0
-    for start, end in _segments(z.shape[0], episode_index):
-        e, v = _energy_terms(z[start:end])
-        energy, spread = energy + e, spread + v
-    return 0.0 if spread == 0.0 else energy / spread
+    return z
 
 
 @torch.no_grad()
@@ -129,3 +147,41 @@ def tokenizer_smoothness(tokenizer, actions: Tensor, episode_index: Tensor | Non
     """:func:`least_energy_smoothness` of the embeddings :func:`tokenizer_latents` returns: the first
     ``n`` actions, one segment per episode (never bridged)."""
     return least_energy_smoothness(*tokenizer_latents(tokenizer, actions, episode_index, n, timestamps))
+
+
+def normalised_dataset_actions(root, repo_id: str) -> dict:
+    """All actions of a LeRobotDataset, normalised with its mean/std (as the policies' pre-processors do),
+    in dataset order, with ``episode_index``, ``frame_index`` and each row's episode length."""
+    from pathlib import Path
+
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    if not (root / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"no LeRobotDataset at {root} (meta/info.json missing); pass the root and "
+                                "repo id of a recorded dataset (lerobot-histat-record writes one)")
+    ds = LeRobotDataset(repo_id, root=root)
+    cols = ds.hf_dataset.with_format("numpy")
+    actions = np.stack(cols["action"]).astype(np.float32)
+    ep = np.asarray(cols["episode_index"], dtype=np.int64)
+    frame = np.asarray(cols["frame_index"], dtype=np.int64)
+    stats = ds.meta.stats["action"]
+    mean, std = np.asarray(stats["mean"], np.float32), np.asarray(stats["std"], np.float32)
+    std = np.where(std < 1e-8, 1.0, std)  # a constant dimension stays 0 instead of dividing by zero
+    _, inverse, counts = np.unique(ep, return_inverse=True, return_counts=True)
+    return {"actions": (actions - mean) / std, "episode_index": ep, "frame_index": frame,
+            "episode_length": counts[inverse], "fps": ds.fps, "n_episodes": int(len(counts))}
+
+
+def score_tokenizer(tokenizer, data: dict, n: int = 500) -> dict:
+    """Both smoothness forms of the embeddings of the first ``n`` actions of ``data``
+    (:func:`normalised_dataset_actions`), and how many distinct embeddings there are (a tokenizer that
+    maps everything to one code scores 0 in both forms: the count says when that happened)."""
+    import numpy as np
+
+    ts = torch.from_numpy(data["frame_index"] / np.maximum(data["episode_length"] - 1, 1)).float()
+    z, seg = tokenizer_latents(tokenizer, torch.from_numpy(data["actions"]),
+                               torch.from_numpy(data["episode_index"]), n=n, timestamps=ts)
+    return {"least_energy": least_energy_smoothness(z, seg), "lipvq": lipvq_smoothness(z, seg),
+            "distinct_latents": int(torch.unique(z, dim=0).shape[0]), "n_latents": int(z.shape[0])}

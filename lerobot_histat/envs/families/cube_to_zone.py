@@ -6,8 +6,9 @@ randomly placed; a task is a (cube, zone) pair, so there are nine: ``CubeToZone-
 only, never on the pair, so two variants reset with the same seed give the same observation: a policy can
 learn the task only from its prompt (ICRT, Fu et al. 2024, made the same point with multi-task scenes).
 
-The train / held-out split and the seed ranges live in ``cube_to_zone.json`` beside this file, the one place
-the demo, the benchmarks and the tests read them from. This module imports no simulator.
+The train / held-out split lives in ``cube_to_zone.json`` beside this file and the seed ranges in
+``lerobot_histat/seeds.py``, the one place each that the demo, the benchmarks and the tests read them from.
+This module imports no simulator.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from functools import cached_property
 from importlib import resources
 
 import numpy as np
+
+from lerobot_histat.seeds import SEEDS
 
 __all__ = ["CUBE_TO_ZONE", "TaskFamily", "TaskVariant"]
 
@@ -58,7 +61,10 @@ class TaskFamily:
         fam = cls(
             name=spec["family"], cubes=tuple(spec["cubes"]), zones=tuple(spec["zones"]),
             train_pairs=tuple(tuple(p) for p in spec["train"]),
-            held_out_pairs=tuple(tuple(p) for p in spec["held_out"]), seeds=dict(spec["seeds"]),
+            held_out_pairs=tuple(tuple(p) for p in spec["held_out"]),
+            # the package-wide ranges (lerobot_histat/seeds.py), under the names the family's scripts use
+            seeds={"train_demos": SEEDS["demonstrations"], "prompt_demos": SEEDS["prompts"],
+                   "validation": SEEDS["validation"], "test": SEEDS["test"]},
         )
         fam.check()
         return fam

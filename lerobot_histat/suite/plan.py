@@ -1,0 +1,143 @@
+"""What the suite runs: the configurations of each of the paper's tables, and the runs they need.
+
+A :class:`Config` is a policy with its options; a :class:`Run` is one config trained on one task with one
+training seed. Two tables that need the same config on the same task share its runs (the run id is a
+hash of what makes the run), so HiST-AT's default is trained once for the main, ablation and codebook
+tables alike.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+
+from lerobot_histat.suite.profiles import Profile
+from lerobot_histat.tokenizers.histat import HiSTATConfig
+
+TOKENIZERS = ("mlp", "bin", "fast", "vq", "lfq", "lipvq", "histat")  # the paper's column order
+TOKENIZER_LABELS = {"mlp": "MLP", "bin": "Bin", "fast": "FAST", "vq": "VQ-VAE", "lfq": "LFQ-VAE",
+                    "lipvq": "LipVQ-VAE", "histat": "HiST-AT"}
+
+
+@dataclass(frozen=True)
+class Task:
+    """A benchmark task: how its data is recorded and how a checkpoint is evaluated on it."""
+
+    name: str
+    env_args: tuple[str, ...]
+    #: the in-context family: trained on its training pairs, evaluated per pair with prompts
+    family: bool = False
+
+
+TASKS: dict[str, Task] = {
+    "PickCube": Task("PickCube", ("--env.type=maniskill", "--env.task=PickCube-v1", "--env.obs_type=state")),
+    "Lift-UR5e": Task("Lift-UR5e", ("--env.type=robosuite", "--env.task=Lift", "--env.robot=UR5e",
+                                    "--env.obs_type=state")),
+    "CubeToZone": Task("CubeToZone", ("--env.type=maniskill", "--env.obs_type=state"), family=True),
+}
+
+
+@dataclass(frozen=True)
+class Config:
+    name: str  # row label in the tables
+    policy_type: str
+    args: tuple[str, ...] = ()
+    #: tokenizer whose trained latents the smoothness table scores (None: no tokenizer to score)
+    tokenizer: str | None = None
+
+    @property
+    def uses_prompt(self) -> bool:
+        return self.policy_type == "icrt_histat" and "--policy.use_prompt=false" not in self.args
+
+
+def _non_default(**values) -> tuple[str, ...]:
+    """HiST-AT options that differ from its defaults (a default-valued row then shares the default's runs)."""
+    default = HiSTATConfig()
+    return tuple(f"--policy.tokenizer.{k}={v}" for k, v in values.items() if getattr(default, k) != v)
+
+
+def icrt(tok: str, *extra: str, name: str | None = None) -> Config:
+    return Config(name or f"ICRT + {TOKENIZER_LABELS[tok]}", "icrt_histat",
+                  (f"--policy.tokenizer.type={tok}", *extra), tokenizer=tok)
+
+
+def act_histat(tok: str) -> Config:
+    return Config(f"ACT + {TOKENIZER_LABELS[tok]}", "act_histat", (f"--policy.tokenizer.type={tok}",), tokenizer=tok)
+
+
+BC_TRANSFORMER = Config("BC-Transformer", "icrt_histat", ("--policy.tokenizer.type=mlp", "--policy.use_prompt=false"))
+LEROBOT_ACT = Config("LeRobot ACT", "act")
+
+#: table name -> (title, configurations, tasks)
+TABLES: dict[str, tuple[str, tuple[Config, ...], tuple[str, ...]]] = {
+    "main": ("Tokenizers inside ICRT, and the policy baselines (the paper's main tables)",
+             (*(icrt(t) for t in TOKENIZERS), BC_TRANSFORMER, LEROBOT_ACT), ("PickCube", "CubeToZone")),
+    # The control for act_histat's action-history input is ACT + MLP: the same executed-action history
+    # through a continuous per-action embedding instead of a quantiser.
+    "act": ("ACT + tokenizer in place of the cVAE encoder (the paper's ManiSkill table)",
+            (*(act_histat(t) for t in TOKENIZERS), LEROBOT_ACT), ("PickCube",)),
+    "ablation": ("HiST-AT's components (Table IV)", (
+        icrt("lipvq", name="LipVQ-VAE"),
+        icrt("histat", "--policy.tokenizer.hierarchical=false", name="+ spatiotemporal reconstruction"),
+        icrt("histat", "--policy.tokenizer.temporal_reconstruction=false", name="+ hierarchical clustering"),
+        icrt("histat", name="+ both (HiST-AT)")), ("PickCube",)),
+    "codebook": ("Codebook sizes (Table VII) and lambda_temp (Table VIII)", (
+        *(icrt("histat", *_non_default(n_sub_codes=z, n_codes=a), name=f"HiST-AT N_z={z}, N_a={a}")
+          for z, a in ((32, 16), (64, 16), (64, 32))),
+        *(icrt("histat", *_non_default(lambda_temp=lt), name=f"HiST-AT lambda_temp={lt}")
+          for lt in (0.002, 0.02, 0.2, 2.0))), ("PickCube",)),
+}
+#: tables computed from other tables' runs (no runs of their own)
+DERIVED_TABLES = {"smoothness": "main", "runtime": "main"}
+
+
+@dataclass(frozen=True)
+class Run:
+    config: Config
+    task: str
+    train_seed: int
+    profile: Profile
+
+    def train_args(self) -> tuple[str, ...]:
+        """Everything that makes this run's training (the run id hashes it)."""
+        defaults = ("--policy.tokenizer.type=histat",) if self.config.policy_type == "icrt_histat" else ()
+        own = self.config.args or defaults
+        return (f"--policy.type={self.config.policy_type}", *own, *self.profile.args_for(self.config.policy_type))
+
+    @property
+    def run_id(self) -> str:
+        key = json.dumps([self.task, self.train_args(), self.train_seed, self.profile.name, self.profile.demos,
+                          self.profile.steps, self.profile.batch_size])
+        # not the row label: two tables naming the same training differently share the run
+        tok = next((a.split("=", 1)[1] for a in self.train_args() if a.startswith("--policy.tokenizer.type=")), "")
+        kind = f"{self.config.policy_type}-{tok}" if tok else self.config.policy_type
+        return f"{self.task}__{kind}__{hashlib.sha1(key.encode()).hexdigest()[:8]}__s{self.train_seed}"
+
+
+def table_names() -> list[str]:
+    return [*TABLES, *DERIVED_TABLES]
+
+
+def plan(profile: Profile, tables: list[str], tasks: list[str] | None = None) -> list[Run]:
+    """The runs the chosen tables need (each once), in table order; ``tasks`` narrows the tasks."""
+    unknown = [t for t in tables if t not in TABLES and t not in DERIVED_TABLES]
+    if unknown:
+        raise ValueError(f"unknown tables {unknown}; choose from {table_names()}")
+    bad_tasks = [t for t in tasks or () if t not in TASKS]
+    if bad_tasks:
+        raise ValueError(f"unknown tasks {bad_tasks}; choose from {sorted(TASKS)}")
+    wanted = {DERIVED_TABLES.get(t, t) for t in tables}
+    runs: dict[str, Run] = {}
+    for name in TABLES:
+        if name not in wanted:
+            continue
+        _, configs, table_tasks = TABLES[name]
+        for task in table_tasks:
+            if tasks and task not in tasks:
+                continue
+            for config in configs:
+                for seed in profile.train_seeds:
+                    run = Run(config, task, seed, profile)
+                    runs.setdefault(run.run_id, run)
+    return list(runs.values())

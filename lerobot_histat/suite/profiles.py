@@ -1,0 +1,64 @@
+"""Suite budgets. ``tiny`` checks the plumbing (seconds per run, in the default test suite), ``cpu`` is
+what a 2-core CPU machine can finish in sittings of a few hours, ``gpu`` is the paper's ManiSkill budget
+(30K iterations, section IV-A) with the policies at their default size."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    #: demonstrations recorded per task (per training pair for the in-context family)
+    demos: int
+    steps: int
+    batch_size: int
+    #: evaluation episodes per run and task column (split over the pairs for the in-context family)
+    eval_episodes: int
+    eval_batch_size: int
+    #: lerobot-train --seed of each repetition
+    train_seeds: tuple[int, ...]
+    device: str = "cpu"
+    num_workers: int = 2
+    #: prompt demonstrations per pair for the in-context family
+    prompt_demos: int = 5
+    #: options added to every run of a policy type (model size for ``tiny``)
+    policy_args: dict[str, tuple[str, ...]] | None = None
+    #: options for the ACT family's chunking (LeRobot ACT and act_histat alike)
+    act_args: tuple[str, ...] = ()
+    #: recorder worker processes (0 = every core)
+    record_workers: int = 0
+
+    def args_for(self, policy_type: str) -> tuple[str, ...]:
+        extra = (self.policy_args or {}).get(policy_type, ())
+        return (*extra, *(self.act_args if policy_type in ("act", "act_histat") else ()))
+
+
+_TINY_ICRT = ("--policy.d_model=32", "--policy.n_layers=1", "--policy.n_heads=2", "--policy.state_hidden_dim=32",
+              "--policy.action_proj_hidden_dim=32", "--policy.head_hidden_dim=32", "--policy.max_prompt_steps=8",
+              "--policy.n_query_steps=4", "--policy.scheduler_warmup_steps=1")
+_TINY_ACT = ("--policy.dim_model=32", "--policy.n_heads=2", "--policy.dim_feedforward=64",
+             "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1")
+
+PROFILES: dict[str, Profile] = {
+    "tiny": Profile(name="tiny", demos=2, steps=4, batch_size=2, eval_episodes=1, eval_batch_size=1,
+                    train_seeds=(1,), num_workers=0, prompt_demos=1, record_workers=1,
+                    policy_args={"icrt_histat": _TINY_ICRT, "act": _TINY_ACT, "act_histat": _TINY_ACT},
+                    act_args=("--policy.chunk_size=8", "--policy.n_action_steps=8")),
+    # 200 demonstrations and 1500 steps: PickCube's best configuration sits well below 100% there
+    # (the demo's 800 demonstrations and 2500 steps reach 92%), so differences can show.
+    "cpu": Profile(name="cpu", demos=200, steps=1500, batch_size=16, eval_episodes=50, eval_batch_size=10,
+                   train_seeds=(1, 2, 3), act_args=("--policy.chunk_size=30", "--policy.n_action_steps=1",
+                                                    "--policy.temporal_ensemble_coeff=0.01")),
+    "gpu": Profile(name="gpu", demos=1000, steps=30_000, batch_size=64, eval_episodes=50, eval_batch_size=25,
+                   train_seeds=(1, 2, 3), device="cuda", num_workers=8,
+                   act_args=("--policy.chunk_size=30", "--policy.n_action_steps=1",
+                             "--policy.temporal_ensemble_coeff=0.01")),
+}
+
+
+def get_profile(name: str) -> Profile:
+    if name not in PROFILES:
+        raise ValueError(f"unknown suite profile {name!r}; choose one of {sorted(PROFILES)}")
+    return PROFILES[name]

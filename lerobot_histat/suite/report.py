@@ -1,0 +1,195 @@
+"""The suite's tables (markdown, one per paper table), its plot and the smoothness of trained tokenizers.
+
+Every figure is computed from the per-run JSONs under ``results/suite/<profile>/runs/``: a cell pools the
+test episodes of its finished training seeds (rate and 95% Wilson interval over all of them) and lists
+the per-seed rates; a cell with no finished run says "not run".
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+from lerobot_histat.experts.evaluate import wilson_interval
+from lerobot_histat.suite.plan import DERIVED_TABLES, TABLES, TASKS, TOKENIZER_LABELS, Run
+
+logger = logging.getLogger(__name__)
+# The paper's Table IX (500 action latents on RoboCasa) and Table X (A100, RoboCasa).
+PAPER_SMOOTHNESS = {"mlp": 5.71, "bin": 12.57, "fast": 5.67, "vq": 4.79, "lfq": 2.34, "lipvq": 0.63, "histat": 0.11}
+PAPER_RUNTIME = {"histat": "5.3 min/epoch, converges ~500 epochs", "lipvq": "4.5 min/epoch, converges ~900 epochs"}
+
+
+def load_results(runs_dir: Path) -> dict[str, dict]:
+    return {p.stem: json.loads(p.read_text()) for p in sorted(Path(runs_dir).glob("*.json"))}
+
+
+def columns_of(task: str) -> list[str]:
+    return ["trained pairs", "held-out pairs"] if TASKS[task].family else ["task"]
+
+
+def cell(runs: list[Run], results: dict[str, dict], column: str) -> dict | None:
+    done = [results[r.run_id]["columns"][column] for r in runs if r.run_id in results]
+    if not done:
+        return None
+    k, n = sum(c["successes"] for c in done), sum(c["episodes"] for c in done)
+    lo, hi = wilson_interval(k, n)
+    return {"successes": k, "episodes": n, "rate": k / n, "wilson95": (lo, hi),
+            "per_seed": [c["rate"] for c in done], "seeds_done": len(done), "seeds_planned": len(runs)}
+
+
+def _fmt(c: dict | None) -> str:
+    if c is None:
+        return "not run"
+    lo, hi = c["wilson95"]
+    seeds = ", ".join(f"{100 * r:.0f}" for r in c["per_seed"])
+    partial = "" if c["seeds_done"] == c["seeds_planned"] else f"; {c['seeds_done']}/{c['seeds_planned']} seeds"
+    return f"{100 * c['rate']:.1f}% ({100 * lo:.0f}-{100 * hi:.0f}) [{seeds}{partial}]"
+
+
+def success_table(name: str, all_runs: list[Run], results: dict, profile) -> tuple[str, list[dict]]:
+    title, configs, tasks = TABLES[name]
+    heads = [(t, col) for t in tasks for col in columns_of(t)]
+    lines = [f"## {title}", "", f"Profile `{profile.name}`: {profile.demos} demonstrations per task, {profile.steps} "
+             f"steps x batch {profile.batch_size}, {profile.eval_episodes} test episodes per seed and column, "
+             f"training seeds {list(profile.train_seeds)}. Cell: success over all finished seeds' test episodes "
+             "(95% Wilson interval) [per-seed %].", "",
+             "| configuration | " + " | ".join(f"{t} {c}" if c != "task" else t for t, c in heads) + " |",
+             "|---|" + "---|" * len(heads)]
+    rows = []
+    for config in configs:
+        cells = []
+        for task, col in heads:
+            runs = [r for r in all_runs if r.config.args == config.args and r.config.policy_type == config.policy_type
+                    and r.task == task]
+            c = cell(runs, results, col)
+            cells.append(_fmt(c))
+            rows.append({"table": name, "configuration": config.name, "task": task, "column": col, **(c or {})})
+        lines.append(f"| {config.name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n", rows
+
+
+def smoothness_table(all_runs: list[Run], results: dict, data_for) -> tuple[str, list[dict]]:
+    """Both smoothness forms of the trained tokenizers of the main table's PickCube runs (500 actions of
+    the task's demonstrations, normalised as the policy does), next to the paper's Table IX."""
+    from lerobot_histat.metrics.smoothness import normalised_dataset_actions, score_tokenizer
+    from lerobot_histat.tokenizers.checkpoint import load_policy_tokenizer
+
+    lines = ["## Latent smoothness of the trained tokenizers (Table IX)", "",
+             "500 consecutive demonstration actions of the task (episodes never bridged) through each trained "
+             "policy's tokenizer. *ours*: least-energy score normalised by the trajectory's spread "
+             "(`lerobot_histat.metrics.least_energy_smoothness`); *LipVQ-VAE form*: the plain sum of squared "
+             "second differences (`lipvq_smoothness`, as LipVQ-VAE's smoothness.py). Mean over seeds. MLP, Bin "
+             "and FAST are the embeddings the policy's loss trained. The paper's values are on RoboCasa.", "",
+             "| tokenizer | task | ours | LipVQ-VAE form | distinct latents / scored | paper | seeds |",
+             "|---|---|---:|---:|---:|---:|---:|"]
+    rows, data_cache = [], {}
+    for tok in TOKENIZER_LABELS:
+        for task in TABLES["main"][2]:
+            if TASKS[task].family:
+                continue
+            runs = [r for r in all_runs if r.config.tokenizer == tok and r.config.policy_type == "icrt_histat"
+                    and r.task == task and r.config.args == (f"--policy.tokenizer.type={tok}",)
+                    and r.run_id in results]
+            if not runs:
+                lines.append(f"| {TOKENIZER_LABELS[tok]} | {task} | not run | not run | | "
+                             f"{PAPER_SMOOTHNESS[tok]} | 0 |")
+                continue
+            if task not in data_cache:
+                d = data_for(task)
+                data_cache[task] = normalised_dataset_actions(d["root"], d["repo_id"])
+            scores = [score_tokenizer(load_policy_tokenizer(results[r.run_id]["checkpoint"])[0], data_cache[task])
+                      for r in runs]
+            mean = {k: sum(s[k] for s in scores) / len(scores) for k in ("least_energy", "lipvq")}
+            distinct = f"{scores[0]['distinct_latents']} / {scores[0]['n_latents']}"
+            lines.append(f"| {TOKENIZER_LABELS[tok]} | {task} | {mean['least_energy']:.3f} | {mean['lipvq']:.4g} | "
+                         f"{distinct} | {PAPER_SMOOTHNESS[tok]} | {len(runs)} |")
+            rows.append({"table": "smoothness", "tokenizer": tok, "task": task, **mean, "per_seed": scores,
+                         "paper": PAPER_SMOOTHNESS[tok]})
+    return "\n".join(lines) + "\n", rows
+
+
+def runtime_table(all_runs: list[Run], results: dict) -> tuple[str, list[dict]]:
+    lines = ["## Runtime, HiST-AT vs LipVQ-VAE in the same suite (Table X)", "",
+             "Training wall time per 1,000 steps (lerobot-train, including its start-up and data loading) and "
+             "lerobot-eval time per task column, mean over finished seeds, same machine and profile. Steps "
+             "to a fixed validation loss: not measured (lerobot-train computes no validation loss).", "",
+             "| tokenizer | task | train s / 1000 steps | eval s per column | seeds | paper (RoboCasa, A100) |",
+             "|---|---|---:|---:|---:|---|"]
+    rows = []
+    for tok in ("histat", "lipvq"):
+        for task in TABLES["main"][2]:
+            done = [results[r.run_id] for r in all_runs if r.config.tokenizer == tok and r.task == task
+                    and r.config.policy_type == "icrt_histat" and r.config.args == (f"--policy.tokenizer.type={tok}",)
+                    and r.run_id in results]
+            if not done:
+                lines.append(f"| {TOKENIZER_LABELS[tok]} | {task} | not run | not run | 0 | {PAPER_RUNTIME[tok]} |")
+                continue
+            train = sum(d["train_s_per_1000_steps"] for d in done) / len(done)
+            ev = sum(sum(c["eval_s"] for c in d["columns"].values()) / len(d["columns"]) for d in done) / len(done)
+            lines.append(f"| {TOKENIZER_LABELS[tok]} | {task} | {train:.0f} | {ev:.0f} | {len(done)} | "
+                         f"{PAPER_RUNTIME[tok]} |")
+            rows.append({"table": "runtime", "tokenizer": tok, "task": task, "train_s_per_1000_steps": train,
+                         "eval_s_per_column": ev, "seeds": len(done)})
+    return "\n".join(lines) + "\n", rows
+
+
+def plot(rows: list[dict], path: Path) -> Path | None:
+    """Success with 95% intervals per configuration, one panel per (table, task column) that has data."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels: dict[tuple, list[dict]] = {}
+    for r in rows:
+        if "rate" in r:
+            panels.setdefault((r["table"], r["task"], r["column"]), []).append(r)
+    if not panels:
+        return None
+    fig, axes = plt.subplots(len(panels), 1, figsize=(7, 0.45 * sum(len(v) for v in panels.values()) + 1.2 * len(panels)),
+                             squeeze=False)
+    for ax, ((table, task, col), rs) in zip(axes[:, 0], panels.items()):
+        y = range(len(rs))
+        rates = [100 * r["rate"] for r in rs]
+        err = [[100 * (r["rate"] - r["wilson95"][0]) for r in rs], [100 * (r["wilson95"][1] - r["rate"]) for r in rs]]
+        ax.barh(list(y), rates, xerr=err, color="tab:blue", alpha=0.7, capsize=3)
+        ax.set_yticks(list(y), [r["configuration"] for r in rs])
+        ax.set_xlim(0, 100)
+        ax.invert_yaxis()
+        ax.set_title(f"{table}: {task}" + ("" if col == "task" else f" ({col})"), fontsize=9)
+    axes[-1, 0].set_xlabel("test success % (95% Wilson interval)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_report(tables: list[str], all_runs: list[Run], results_dir: Path, profile, data_for,
+                 header: str = "") -> Path:
+    results = load_results(Path(results_dir) / "runs")
+    mine = [results[r.run_id] for r in all_runs if r.run_id in results]
+    train_h = sum(d["train_wall_s"] for d in mine) / 3600
+    eval_h = sum(c["eval_s"] for d in mine for c in d["columns"].values()) / 3600
+    cost = (f"{len(mine)}/{len(all_runs)} runs finished; their training took {train_h:.2f} h and evaluation "
+            f"{eval_h:.2f} h of wall time (recording: `record_*.log` and `.suite_recorded.json` under the work dir).")
+    parts, rows = [f"# Suite results, profile `{profile.name}`", "", header, "", cost, ""], []
+    for name in tables:
+        if name in TABLES:
+            md, r = success_table(name, all_runs, results, profile)
+        elif name == "smoothness":
+            md, r = smoothness_table(all_runs, results, data_for)
+        elif name == "runtime":
+            md, r = runtime_table(all_runs, results)
+        else:
+            raise ValueError(f"unknown table {name!r}; choose from {[*TABLES, *DERIVED_TABLES]}")
+        parts.append(md)
+        rows += r
+    out = Path(results_dir)
+    (out / "tables.md").write_text("\n".join(parts))
+    (out / "tables.json").write_text(json.dumps(rows, indent=1, default=str) + "\n")
+    png = plot(rows, out / "success.png")
+    if png:
+        (out / "tables.md").write_text("\n".join(parts) + f"\n![success per configuration]({png.name})\n")
+    return out / "tables.md"

@@ -1,0 +1,136 @@
+"""Executing a suite plan: data once per task, then train -> evaluate -> one JSON per run.
+
+Resumability is by files: a run whose ``runs/<run_id>.json`` exists is done and never redone; a run
+without it starts again from nothing (its work folder is removed first), so an interrupted training or
+evaluation never leaves a half-result behind. Data is recorded with our experts once per task and
+profile; an interrupted recording resumes (the recorder keeps every finished episode).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import shutil
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
+from lerobot_histat.experts.evaluate import wilson_interval
+from lerobot_histat.seeds import first_seed
+from lerobot_histat.suite.lerobot_cli import cli, last_checkpoint, read_eval_info, run_logged
+from lerobot_histat.suite.plan import TASKS, Run
+
+logger = logging.getLogger(__name__)
+HELD_OUT_OFFSET = 50_000  # CubeToZone's held-out pairs roll out from here inside the test range
+PAIR_STRIDE = 1_000  # each pair's layouts start this far from the previous pair's
+
+
+def _write_json(path: Path, data: dict) -> None:
+    """Atomically: a reader never sees half a file, and a crash leaves either the old file or none."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=1, default=str) + "\n")
+    tmp.replace(path)
+
+
+class Suite:
+    def __init__(self, work_dir: Path, results_dir: Path):
+        self.work = Path(work_dir)
+        self.results = Path(results_dir)
+        self.runs_dir = self.results / "runs"
+
+    # -- data ----------------------------------------------------------------------------------------
+    def data(self, task: str, profile) -> dict[str, Path | str]:
+        """Record the task's demonstrations (and prompts for the family) unless already recorded."""
+        root = self.work / "data" / task
+        out: dict[str, Path | str] = {"root": root / "train", "repo_id": f"local/suite_{task}_train"}
+        jobs = [("train", out["root"], out["repo_id"], profile.demos, first_seed("demonstrations"),
+                 [v.task for v in CUBE_TO_ZONE.train] if TASKS[task].family else None)]
+        if TASKS[task].family:
+            out["prompt_root"], out["prompt_repo_id"] = root / "prompts", f"local/suite_{task}_prompts"
+            jobs.append(("prompts", out["prompt_root"], out["prompt_repo_id"], profile.prompt_demos,
+                         first_seed("prompts"), list(CUBE_TO_ZONE.variants)))
+        for what, dst, repo, n, seed, tasks in jobs:
+            marker = dst / ".suite_recorded.json"
+            if marker.is_file():
+                continue
+            env_args = list(TASKS[task].env_args)
+            if tasks:
+                env_args += [f"--env.task={tasks[0]}", f"--extra_tasks=[{','.join(tasks[1:])}]"]
+            cmd = [cli("lerobot-histat-record"), *env_args, f"--num_episodes={n}", f"--root={dst}",
+                   f"--repo_id={repo}", f"--seed={seed}", f"--num_workers={profile.record_workers}"]
+            logger.info("recording %s %s: %d episodes%s from seed %d -> %s", task, what, n,
+                        " per task" if tasks else "", seed, dst)
+            wall = run_logged(cmd, root / f"record_{what}.log")
+            _write_json(marker, {"command": cmd, "wall_s": wall, "episodes_per_task": n})
+        return out
+
+    # -- one run -------------------------------------------------------------------------------------
+    def result_path(self, run: Run) -> Path:
+        return self.runs_dir / f"{run.run_id}.json"
+
+    def execute(self, run: Run) -> dict:
+        done = self.result_path(run)
+        if done.is_file():
+            return json.loads(done.read_text())
+        data = self.data(run.task, run.profile)
+        work = self.work / "runs" / run.run_id
+        if work.exists():
+            logger.info("%s: restarting an interrupted run from nothing", run.run_id)
+            shutil.rmtree(work)
+        p = run.profile
+        train_cmd = [cli("lerobot-train"), *run.train_args(), f"--dataset.repo_id={data['repo_id']}",
+                     f"--dataset.root={data['root']}", f"--policy.device={p.device}", "--policy.push_to_hub=false",
+                     "--wandb.enable=false", f"--batch_size={p.batch_size}", f"--steps={p.steps}",
+                     f"--save_freq={p.steps}", f"--log_freq={max(1, min(100, p.steps))}",
+                     f"--num_workers={p.num_workers}", f"--output_dir={work / 'train'}", f"--seed={run.train_seed}",
+                     f"--job_name=suite_{run.run_id}"]
+        logger.info("%s: lerobot-train, %d steps", run.run_id, p.steps)
+        train_s = run_logged(train_cmd, work / "train.log")
+        ckpt = last_checkpoint(work / "train")
+        if ckpt is None:
+            raise RuntimeError(f"lerobot-train finished without {work / 'train/checkpoints/last/pretrained_model'}")
+        evals = self._evaluate(run, ckpt, data, work)
+        result = {
+            "run_id": run.run_id, "table_config": run.config.name, "policy_type": run.config.policy_type,
+            "tokenizer": run.config.tokenizer, "task": run.task, "train_seed": run.train_seed,
+            "profile": asdict(p), "train_command": train_cmd, "train_wall_s": train_s,
+            "train_s_per_1000_steps": 1000 * train_s / p.steps, "checkpoint": str(ckpt), "columns": evals,
+            "finished_utc": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+        }
+        _write_json(done, result)
+        return result
+
+    def _evaluate(self, run: Run, ckpt: Path, data: dict, work: Path) -> dict[str, dict]:
+        p, env_args = run.profile, list(TASKS[run.task].env_args)
+        base = [cli("lerobot-eval"), f"--policy.path={ckpt}", f"--policy.device={p.device}"]
+        test = first_seed("test")
+        if not TASKS[run.task].family:
+            return {"task": self._eval_cell(base + env_args, [(None, test)], p.eval_episodes, p, work / "eval")}
+        prompt = ([f"--policy.prompt_dataset_root={data['prompt_root']}",
+                   f"--policy.prompt_dataset_repo_id={data['prompt_repo_id']}"] if run.config.uses_prompt else [])
+        columns = {}
+        for column, pairs, offset in (("trained pairs", CUBE_TO_ZONE.train, 0),
+                                      ("held-out pairs", CUBE_TO_ZONE.held_out, HELD_OUT_OFFSET)):
+            per_pair = math.ceil(p.eval_episodes / len(pairs))
+            cells = [(v.task, test + offset + k * PAIR_STRIDE) for k, v in enumerate(pairs)]
+            columns[column] = self._eval_cell(base + env_args + prompt, cells, per_pair, p,
+                                              work / f"eval_{column.split()[0]}")
+        return columns
+
+    def _eval_cell(self, base: list[str], cells: list, n: int, p, out: Path) -> dict:
+        successes = episodes = 0
+        eval_s, commands = 0.0, []
+        for task, seed in cells:
+            folder = out / (task or "task")
+            cmd = [*base, *([f"--env.task={task}"] if task else []), f"--eval.n_episodes={n}",
+                   f"--eval.batch_size={min(p.eval_batch_size, n)}", f"--output_dir={folder}", f"--seed={seed}"]
+            run_logged(cmd, folder.with_suffix(".log"))
+            r = read_eval_info(folder)
+            successes, episodes, eval_s = successes + r.successes, episodes + r.episodes, eval_s + r.eval_seconds
+            commands.append(cmd)
+        lo, hi = wilson_interval(successes, episodes)
+        return {"successes": successes, "episodes": episodes, "rate": successes / episodes, "wilson95": [lo, hi],
+                "eval_s": eval_s, "commands": commands}

@@ -1,0 +1,91 @@
+"""The comparison suite (``lerobot-histat-suite``): the plan, and the ``tiny`` profile end to end through the
+real recorder, ``lerobot-train`` and ``lerobot-eval`` (PickCube, two configurations), including a rerun that
+keeps a finished run and restarts an interrupted one from nothing."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lerobot_histat.suite.lerobot_cli import read_eval_info
+from lerobot_histat.suite.plan import TABLES, plan
+from lerobot_histat.suite.profiles import get_profile
+
+
+def test_plan_shares_identical_trainings_between_tables_and_keeps_seeds_apart():
+    cpu = get_profile("cpu")
+    runs = plan(cpu, ["main", "act", "ablation", "codebook"])
+    ids = [r.run_id for r in runs]
+    assert len(ids) == len(set(ids))
+    # HiST-AT's default appears in main, ablation ("+ both") and codebook ((64, 16) and lambda_temp 0.02),
+    # and is trained once per seed and task
+    histat_pick = [r for r in runs if r.task == "PickCube" and r.config.policy_type == "icrt_histat"
+                   and r.config.args == ("--policy.tokenizer.type=histat",)]
+    assert len(histat_pick) == len(cpu.train_seeds)
+    main_rows = len(TABLES["main"][1]) * len(cpu.train_seeds)
+    assert len(plan(cpu, ["main"], ["PickCube"])) == main_rows
+    assert len({r.train_seed for r in runs}) == 3
+    with pytest.raises(ValueError, match="unknown tables"):
+        plan(cpu, ["nope"])
+    with pytest.raises(ValueError, match="unknown tasks"):
+        plan(cpu, ["main"], ["NoSuchTask"])
+    with pytest.raises(ValueError, match="unknown suite profile"):
+        get_profile("huge")
+
+
+def test_read_eval_info_refuses_a_layout_it_does_not_know(tmp_path):
+    (tmp_path / "eval_info.json").write_text(json.dumps({"overall": {"pc_success": 50.0}}))
+    with pytest.raises(ValueError, match="eval_info.json layout"):
+        read_eval_info(tmp_path)
+    with pytest.raises(FileNotFoundError):
+        read_eval_info(tmp_path / "missing")
+
+
+def _suite(tmp_path: Path, only: str) -> subprocess.CompletedProcess:
+    cmd = [str(Path(sys.executable).parent / "lerobot-histat-suite"), "--profile", "tiny",
+           "--tables", "main,smoothness,runtime", "--tasks", "PickCube", "--only", only,
+           "--work_dir", str(tmp_path / "work"), "--results_dir", str(tmp_path / "results")]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+
+
+@pytest.mark.timeout(900)
+def test_tiny_profile_records_trains_evaluates_resumes_and_writes_tables(tmp_path):
+    first = _suite(tmp_path, "icrt_histat-histat")
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    runs = tmp_path / "results" / "runs"
+    (histat_json,) = runs.glob("PickCube__icrt_histat-histat__*.json")
+    histat = json.loads(histat_json.read_text())
+    col = histat["columns"]["task"]
+    assert col["episodes"] == 1 and col["successes"] in (0, 1) and col["eval_s"] > 0
+    assert histat["train_command"][0].endswith("lerobot-train") and "--seed=1" in histat["train_command"]
+    # evaluated by lerobot-eval on the test range of lerobot_histat.seeds
+    assert any(a == "--seed=200000" for a in col["commands"][0])
+    assert Path(histat["checkpoint"], "model.safetensors").is_file()
+    recorded = json.loads((tmp_path / "work/data/PickCube/train/.suite_recorded.json").read_text())
+    assert recorded["episodes_per_task"] == 2
+
+    # An interrupted run (its work folder without a result) restarts from nothing; the finished one is kept.
+    act_work = [r for r in plan(get_profile("tiny"), ["main"], ["PickCube"]) if r.config.policy_type == "act"][0]
+    stale = tmp_path / "work" / "runs" / act_work.run_id / "train" / "half_written_checkpoint"
+    stale.mkdir(parents=True)
+    mtime = histat_json.stat().st_mtime_ns
+    second = _suite(tmp_path, "icrt_histat-histat,__act__")
+    assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
+    assert "1 to do" in second.stdout  # the finished HiST-AT run is not in the plan's to-do
+    assert histat_json.stat().st_mtime_ns == mtime
+    assert not stale.exists()
+    act = json.loads((runs / f"{act_work.run_id}.json").read_text())
+    assert act["policy_type"] == "act" and act["columns"]["task"]["episodes"] == 1
+
+    md = (tmp_path / "results" / "tables.md").read_text()
+    assert "| ICRT + HiST-AT | " in md and "| LeRobot ACT | " in md
+    assert "| ICRT + MLP | not run |" in md
+    hist_row = next(ln for ln in md.splitlines() if ln.startswith("| HiST-AT | PickCube |") and "0.11" in ln)
+    assert "not run" not in hist_row  # its smoothness was computed from the trained checkpoint
+    assert (tmp_path / "results" / "success.png").stat().st_size > 1000
+    rows = json.loads((tmp_path / "results" / "tables.json").read_text())
+    assert any(r.get("table") == "runtime" and r["tokenizer"] == "histat" for r in rows)
