@@ -14,6 +14,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 logger = logging.getLogger(__name__)
 
 # The venv's console scripts sit next to the interpreter running pytest.
@@ -142,3 +144,16 @@ def train_in_process(args: list[str]) -> None:
     cfg = draccus.parse(config_class=TrainPipelineConfig, args=args)
     with torch_threads(1):  # as the subprocesses run (see subprocess_env)
         train(cfg)
+
+
+def check_eval_info(info: dict, n_episodes: int) -> list[bool]:
+    """Assert what a real ``lerobot-eval`` run must have written: ``n_episodes`` episodes, one success flag and
+    a finite return per episode, and an overall success rate that is those flags' mean. Returns the flags."""
+    import math
+
+    successes = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
+    rewards = [float(r) for task in info["per_task"] for r in task["metrics"]["sum_rewards"]]
+    assert info["overall"]["n_episodes"] == n_episodes == len(successes) == len(rewards), info["overall"]
+    assert all(math.isfinite(r) for r in rewards), rewards
+    assert info["overall"]["pc_success"] == pytest.approx(100.0 * sum(successes) / n_episodes)
+    return successes

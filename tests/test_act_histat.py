@@ -431,3 +431,38 @@ def test_image_of_the_wrong_size():
     bad = {**good, "observation.images.front": torch.rand(1, 3, 24, 24)}
     with pytest.raises(ValueError, match=r"'observation\.images\.front'.*\(3, 24, 24\).*\(3, 32, 32\).*32x32"):
         policy.select_action(bad)
+
+
+def test_offline_backbone_download_names_the_option_and_loading_a_checkpoint_downloads_nothing(monkeypatch):
+    """ACT's default camera backbone downloads ImageNet weights: offline that is a clear error naming
+    --policy.pretrained_backbone_weights=null, and a checkpoint being loaded never downloads them."""
+    import urllib.error
+
+    import torchvision
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_histat.policies.act_histat import ACTHistatPolicy
+
+    real = torchvision.models.resnet18
+    asked = []
+
+    def offline_resnet18(*args, weights=None, **kwargs):
+        asked.append(weights)
+        if weights is not None:
+            raise urllib.error.URLError("[Errno -3] Temporary failure in name resolution")
+        return real(*args, weights=None, **kwargs)
+
+    monkeypatch.setattr(torchvision.models, "resnet18", offline_resnet18)
+    cfg = tiny_config("lipvq")
+    assert cfg.pretrained_backbone_weights is not None  # ACT's default
+    cfg.input_features = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(8,)),
+                          "observation.images.front": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 32, 32))}
+    cfg.output_features = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(7,))}
+    with pytest.raises(RuntimeError, match=r"--policy\.pretrained_backbone_weights=null.*offline|offline.*"
+                                           r"--policy\.pretrained_backbone_weights=null"):
+        ACTHistatPolicy(cfg)
+    assert cfg.pretrained_backbone_weights is not None  # the config is left as it was
+    cfg.pretrained_path = "/some/checkpoint"
+    asked.clear()
+    ACTHistatPolicy(cfg)
+    assert asked == [None] and cfg.pretrained_backbone_weights is not None

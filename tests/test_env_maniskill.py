@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from lerobot_histat.envs.maniskill import AGENT_POS_DIM, TASKS, ManiSkillEnvConfig
+from _integration_common import check_eval_info
 
 
 # -- config (no simulator) -------------------------------------------------------------------------------
@@ -229,7 +230,8 @@ def test_lerobot_eval_runs_act_checkpoint_on_maniskill(tmp_path):
     info = json.loads((eval_dir / "eval_info.json").read_text())
     overall = info["overall"]
     assert overall["n_episodes"] == 2, out[-2000:]
-    assert 0.0 <= overall["pc_success"] <= 100.0
+    # a 2-step ACT in 30 steps: flags consistent with the rate, and it cannot have lifted the cube
+    assert check_eval_info(info, 2) == [False, False]
     videos = list(eval_dir.rglob("*.mp4"))
     assert videos, f"lerobot-eval wrote no video; files: {[str(p) for p in eval_dir.rglob('*')]}"
     shutil.rmtree(tmp_path, ignore_errors=True)

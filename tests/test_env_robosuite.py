@@ -19,6 +19,7 @@ from lerobot.envs.factory import make_env
 from lerobot.envs.utils import env_to_policy_features, preprocess_observation
 
 from lerobot_histat.envs.robosuite import RobosuiteEnvConfig
+from _integration_common import check_eval_info
 
 
 # -- config --------------------------------------------------------------------------------------
@@ -333,6 +334,6 @@ def test_lerobot_train_and_eval_act_on_robosuite(tmp_path: Path):
     )
     info = json.loads((eval_out / "eval_info.json").read_text())
     print("lerobot-eval overall:", json.dumps(info["overall"]))  # visible with pytest -s
-    assert info["overall"]["n_episodes"] == 2
-    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+    # flags consistent with the rate; a barely trained policy cannot lift the cube in 20 steps
+    assert check_eval_info(info, 2) == [False, False]
     assert len(list((eval_out / "videos").rglob("*.mp4"))) >= 1

@@ -18,7 +18,7 @@ import subprocess
 
 import pytest
 
-from _integration_common import VENV_BIN, cli_args, last_checkpoint, run_logged, subprocess_env
+from _integration_common import VENV_BIN, check_eval_info, cli_args, last_checkpoint, run_logged, subprocess_env
 
 ENVS = {
     "maniskill": ["--env.type=maniskill", "--env.task=PickCube-v1", "--env.obs_type=state"],
@@ -66,8 +66,8 @@ def test_lerobot_eval_runs_icrt_histat(tmp_path, env_type, checkpoints):
                tmp_path / "eval.log", 900, env)
     info = json.loads((eval_dir / "eval_info.json").read_text())
     overall = info["overall"]
-    assert overall["n_episodes"] == 2
-    assert 0.0 <= overall["pc_success"] <= 100.0
+    # flags consistent with the rate; a checkpoint of a few steps cannot solve the task in 25 steps
+    assert check_eval_info(info, 2) == [False, False], overall
     videos = list(eval_dir.rglob("*.mp4"))
     assert videos and all(v.stat().st_size > 0 for v in videos), videos
 

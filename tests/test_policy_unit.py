@@ -539,3 +539,40 @@ def test_ema_weights_follow_training_and_drive_inference(state_ds, tmp_path):
     loaded = ICRTHistatPolicy.from_pretrained(tmp_path / "ema")
     torch.testing.assert_close(loaded.model_ema.head[0].weight, policy.model_ema.head[0].weight)
     assert int(loaded.ema_updates) == 1
+
+
+@pytest.mark.parametrize("policy_type", ["icrt_histat", "act_histat"])
+def test_loading_a_checkpoint_never_refits_or_reads_a_dataset(state_ds, tmp_path, monkeypatch, policy_type):
+    """``make_policy`` with ``pretrained_path`` (lerobot-train --resume, lerobot-eval) hands the dataset's metadata
+    over; the fitted tokenizer must come from the weights, never from refitting on that dataset."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    import lerobot.datasets.lerobot_dataset as lerobot_dataset
+    import lerobot_histat.policies.tokenizer_setup as setup
+
+    if policy_type == "icrt_histat":
+        policy, pre, _ = _policy(state_ds, _cfg("bin"))
+        tok = policy.model.tokenizer
+    else:
+        from lerobot_histat.policies.act_histat import ACTHistatConfig
+
+        cfg = ACTHistatConfig(device="cpu", chunk_size=4, n_action_steps=4, dim_model=32, n_heads=2,
+                              dim_feedforward=64, n_encoder_layers=1, n_decoder_layers=1)
+        cfg.tokenizer = TokenizerConfig.get_choice_class("bin")()
+        policy = make_policy(cfg, ds_meta=state_ds.meta)
+        tok = policy.tokenizer
+    assert tok.is_fitted
+    policy.save_pretrained(tmp_path / "ckpt")
+    fitted = {k: v.clone() for k, v in tok.state_dict().items()}
+
+    def no_dataset(*a, **k):
+        raise AssertionError("loading a checkpoint opened a LeRobotDataset")
+
+    monkeypatch.setattr(lerobot_dataset, "LeRobotDataset", no_dataset)
+    monkeypatch.setattr(setup, "fit_on_dataset", no_dataset)
+    cfg = PreTrainedConfig.from_pretrained(tmp_path / "ckpt")
+    cfg.pretrained_path = tmp_path / "ckpt"
+    loaded = make_policy(cfg, ds_meta=state_ds.meta)
+    loaded_tok = loaded.model.tokenizer if policy_type == "icrt_histat" else loaded.tokenizer
+    for k, v in loaded_tok.state_dict().items():
+        torch.testing.assert_close(v, fitted[k])

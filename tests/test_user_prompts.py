@@ -230,6 +230,14 @@ def test_lerobot_eval_takes_the_prompt_from_a_foreign_dataset(data):
                 proc.kill()
                 proc.wait()
     info = json.loads((base / "eval_ok" / "eval_info.json").read_text())
-    assert info["overall"]["n_episodes"] == 1
+    from _integration_common import check_eval_info
+
+    assert check_eval_info(info, 1) == [False]  # an untrained checkpoint in 6 steps places no cube
+    (video,) = (base / "eval_ok").rglob("*.mp4")
+    import av
+
+    with av.open(str(video)) as container:
+        frames = sum(1 for _ in container.decode(video=0))
+    assert frames == 6, frames  # LeRobot keeps done_index + 1 frames: 6 for the 6-step episode
     # The prompt came from the foreign dataset (the checkpoint's own library has no demonstration of this task).
     assert f"demonstrations of ['{CUBE_TASK}'] from prompt dataset" in log and str(prompts.root) in log, log[-3000:]

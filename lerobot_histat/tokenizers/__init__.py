@@ -4,26 +4,14 @@ Select one with ``--policy.tokenizer.type=<name>``; ``REGISTRY`` maps each name 
 """
 
 from lerobot_histat.tokenizers.base import (
+    REGISTRY,
     ActionTokenizer,
     TokenizerConfig,
     TokenizerInputError,
     TokenizerOutput,
     make_tokenizer,
+    register_tokenizer,
 )
-
-REGISTRY: dict[str, type[ActionTokenizer]] = {}
-
-
-def register_tokenizer(name: str):
-    """Class decorator: registers the tokenizer class and its config as the draccus choice ``name``."""
-
-    def wrap(cls: type[ActionTokenizer]) -> type[ActionTokenizer]:
-        TokenizerConfig.register_subclass(name)(cls.config_class)
-        REGISTRY[name] = cls
-        return cls
-
-    return wrap
-
 
 # Importing the modules runs their @register_tokenizer decorators.
 from lerobot_histat.tokenizers import (  # noqa: E402,F401

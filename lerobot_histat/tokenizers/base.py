@@ -179,10 +179,23 @@ def check_codes(name: str, codes: Tensor, n_levels: int, sizes: tuple[int, ...])
             )
 
 
+#: tokenizer name -> its module class (filled by :func:`register_tokenizer` as each module is imported)
+REGISTRY: dict[str, type[ActionTokenizer]] = {}
+
+
+def register_tokenizer(name: str):
+    """Class decorator: registers the tokenizer class and its config as the draccus choice ``name``."""
+
+    def wrap(cls: type[ActionTokenizer]) -> type[ActionTokenizer]:
+        TokenizerConfig.register_subclass(name)(cls.config_class)
+        REGISTRY[name] = cls
+        return cls
+
+    return wrap
+
+
 def make_tokenizer(config: TokenizerConfig) -> ActionTokenizer:
     """Build the tokenizer a config names. Tokenizer modules register themselves in ``REGISTRY``."""
-    from lerobot_histat.tokenizers import REGISTRY
-
     try:
         cls = REGISTRY[config.type]
     except KeyError as e:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import draccus
 
-from lerobot_histat.tokenizers import REGISTRY, ActionTokenizer, TokenizerConfig, make_tokenizer
+from lerobot_histat.tokenizers.base import REGISTRY, ActionTokenizer, TokenizerConfig, make_tokenizer
 
 logger = logging.getLogger(__name__)
 

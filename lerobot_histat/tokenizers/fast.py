@@ -65,8 +65,13 @@ from tokenizers import Tokenizer, models, trainers
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from lerobot_histat.tokenizers import register_tokenizer
-from lerobot_histat.tokenizers.base import ActionTokenizer, TokenizerConfig, TokenizerInputError, TokenizerOutput
+from lerobot_histat.tokenizers.base import (
+    ActionTokenizer,
+    register_tokenizer,
+    TokenizerConfig,
+    TokenizerInputError,
+    TokenizerOutput,
+)
 from lerobot_histat.tokenizers.losses import reduce_rows, valid_weights
 
 logger = logging.getLogger(__name__)

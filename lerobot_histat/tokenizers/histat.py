@@ -69,9 +69,8 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
-from lerobot_histat.tokenizers import register_tokenizer
+from lerobot_histat.tokenizers.base import register_tokenizer, TokenizerInputError
 from lerobot_histat.tokenizers.autoencoder import CodebookConfig, Quantized, QuantizedAutoencoder
-from lerobot_histat.tokenizers.base import TokenizerInputError
 from lerobot_histat.tokenizers.layers import chunk_positions
 from lerobot_histat.tokenizers.lipschitz import LIPSCHITZ_MODES, LipschitzMLP
 from lerobot_histat.tokenizers.losses import LossBook

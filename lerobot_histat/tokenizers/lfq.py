@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from torch import nn
 
-from lerobot_histat.tokenizers import register_tokenizer
+from lerobot_histat.tokenizers.base import register_tokenizer
 from lerobot_histat.tokenizers.autoencoder import AutoencoderConfig, QuantizedAutoencoder
 from lerobot_histat.tokenizers.quantize import LookupFreeQuantizer
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from lerobot_histat.tokenizers import register_tokenizer
+from lerobot_histat.tokenizers.base import register_tokenizer
 from lerobot_histat.tokenizers.lipschitz import LIPSCHITZ_MODES, LipschitzMLP
 from lerobot_histat.tokenizers.vq import VQConfig, VQVAETokenizer
 

@@ -19,8 +19,12 @@ from typing import ClassVar
 import torch
 from torch import Tensor, nn
 
-from lerobot_histat.tokenizers import register_tokenizer
-from lerobot_histat.tokenizers.base import ActionTokenizer, TokenizerConfig, TokenizerOutput
+from lerobot_histat.tokenizers.base import (
+    ActionTokenizer,
+    register_tokenizer,
+    TokenizerConfig,
+    TokenizerOutput,
+)
 from lerobot_histat.tokenizers.layers import build_mlp
 from lerobot_histat.tokenizers.losses import reduce_rows, valid_weights
 

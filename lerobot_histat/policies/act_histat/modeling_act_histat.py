@@ -64,7 +64,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from lerobot.configs.types import FeatureType, NormalizationMode
+from lerobot.configs.types import FeatureType
 from lerobot.policies.act.modeling_act import ACTEncoder, ACTPolicy, create_sinusoidal_pos_embedding
 from lerobot.utils.constants import ACTION, OBS_STATE
 
@@ -72,6 +72,7 @@ from lerobot_histat.compat import missing_internal_error
 from lerobot_histat.policies.act_histat.configuration_act_histat import ACTHistatConfig
 from lerobot_histat.policies.config_utils import check_dataset_features
 from lerobot_histat.policies.model_card import PolicyCardSpec, build_model_card
+from lerobot_histat.policies.tokenizer_setup import fit_if_needed, with_tokenizer_group
 from lerobot_histat.tokenizers.base import ActionTokenizer, TokenizerOutput, make_tokenizer
 
 logger = logging.getLogger(__name__)
@@ -133,7 +134,7 @@ class ACTHistatPolicy(ACTPolicy):
                 f"{type(config).__name__} (policy type {other!r}); load that checkpoint with its own class: "
                 f"lerobot.policies.factory.get_policy_class({other!r}).from_pretrained(path)"
             )
-        super().__init__(config)  # validate_features, LeRobot's ACT model without the cVAE, reset()
+        self._build_act(config)  # validate_features, LeRobot's ACT model without the cVAE, reset()
         if dataset_meta is not None:
             check_dataset_features(self.config, dataset_meta)
         self.action_encoder = TokenizerLatentEncoder(config)
@@ -151,53 +152,36 @@ class ACTHistatPolicy(ACTPolicy):
             starts[eps["episode_index"]] = eps["dataset_from_index"]
             lengths[eps["episode_index"]] = eps["length"]
             self.episode_starts, self.episode_lengths = torch.from_numpy(starts), torch.from_numpy(lengths)
-            # A checkpoint being loaded (pretrained_path) brings its fitted state in its weights.
-            if self.tokenizer.requires_fit and not self.tokenizer.is_fitted and not config.pretrained_path:
-                stats = dataset_stats if dataset_stats is not None else dataset_meta.stats
-                self._fit_tokenizer(dataset_meta, stats)
+        fit_if_needed(self.tokenizer, config, dataset_meta, dataset_stats)
 
     @property
     def tokenizer(self) -> ActionTokenizer:
         return self.action_encoder.tokenizer
 
-    # -- setup ---------------------------------------------------------------------------------------
-    def _fit_tokenizer(self, meta, stats: dict[str, dict[str, Any]] | None) -> None:
-        """Fit dataset-dependent tokenizer state on the dataset's actions, normalised as LeRobot's
-        pre-processor normalises them (same statistics, same mapping, same code). All episodes are used,
-        also under ``--dataset.episodes`` (the metadata does not say which ones lerobot-train selected)."""
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
-        from lerobot.processor import NormalizerProcessorStep, TransitionKey
-        from lerobot.processor.converters import create_transition
-
-        mode = self.config.normalization_mapping.get(FeatureType.ACTION.value, NormalizationMode.IDENTITY)
-        if mode is not NormalizationMode.IDENTITY and (not stats or ACTION not in stats):
-            raise ValueError(
-                f"cannot fit the {self.config.tokenizer.type!r} tokenizer: dataset {meta.repo_id!r} has no "
-                "statistics for 'action'; compute them (LeRobot writes meta/stats.json when recording) or pass "
-                "dataset_stats=..."
-            )
-        hf = LeRobotDataset(meta.repo_id, root=meta.root).hf_dataset.with_format("numpy")
-        actions = torch.from_numpy(np.stack(hf[ACTION])).float()
-        episodes = torch.from_numpy(np.asarray(hf["episode_index"])).long()
-        normalizer = NormalizerProcessorStep(
-            features={ACTION: self.config.action_feature}, norm_map=self.config.normalization_mapping,
-            stats={ACTION: stats[ACTION]} if stats and ACTION in stats else {},
-        )
-        actions = normalizer(create_transition(action=actions))[TransitionKey.ACTION]
-        logger.info("fitting tokenizer %s on %d normalised training actions", self.config.tokenizer.type,
-                    len(actions))
-        self.tokenizer.fit(actions, episodes)
+    def _build_act(self, config: ACTHistatConfig) -> None:
+        """LeRobot ACT's constructor, which downloads the camera backbone's ImageNet weights
+        (``pretrained_backbone_weights``). Loading a checkpoint skips the download (its weights replace them);
+        a download that fails (offline) is an error naming the option to change."""
+        weights = config.pretrained_backbone_weights
+        if config.pretrained_path and weights is not None:
+            config.pretrained_backbone_weights = None
+        try:
+            super().__init__(config)
+        except OSError as e:  # urllib.error.URLError, socket errors, an unwritable torch cache
+            if weights is None or config.pretrained_path:
+                raise
+            raise RuntimeError(
+                f"act_histat: could not fetch the camera backbone's pretrained weights {weights!r} "
+                f"({type(e).__name__}: {e}); is this machine offline? Train with "
+                "--policy.pretrained_backbone_weights=null (the backbone then learns from scratch, as icrt_histat's "
+                "does by default), or put the weights in torch's cache ($TORCH_HOME/hub/checkpoints) first"
+            ) from e
+        finally:
+            config.pretrained_backbone_weights = weights
 
     def get_optim_params(self) -> list[dict]:
         """ACT's groups (everything / camera backbone) minus the tokenizer, which gets its own group."""
-        tok = [p for p in self.tokenizer.parameters() if p.requires_grad]
-        tok_ids = {id(p) for p in tok}
-        groups = [{**g, "params": [p for p in g["params"] if id(p) not in tok_ids]}
-                  for g in super().get_optim_params()]
-        if tok:
-            groups.append({"params": tok, "lr": self.config.tokenizer_lr,
-                           "weight_decay": self.config.tokenizer_weight_decay})
-        return groups
+        return with_tokenizer_group(super().get_optim_params(), self.tokenizer, self.config)
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
         """Hub README naming the policy, the tokenizer and the dataset (rendered offline)."""

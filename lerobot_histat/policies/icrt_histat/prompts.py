@@ -12,9 +12,11 @@ pre-processor's library (by task text, ``prompt_task``, ``prompt_episode``, ``pr
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -29,9 +31,14 @@ from lerobot_histat.policies.icrt_histat.processor_icrt_histat import (
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["PromptLibrary"]
+__all__ = ["PromptLibrary", "PromptSource"]
 
 PREPROCESSOR_CONFIG = "policy_preprocessor.json"  # lerobot.utils.constants.POLICY_PREPROCESSOR_DEFAULT_NAME
+
+
+def split_prompt(batch: dict[str, Any]) -> dict[str, Tensor]:
+    """The ``prompt.*`` entries of a batch, without the prefix."""
+    return {k[len(PROMPT):]: v for k, v in batch.items() if k.startswith(PROMPT)}
 
 
 def default_root(repo_id: str) -> Path:
@@ -183,3 +190,140 @@ class PromptLibrary:
         lib = cls(tensors, [bank.task_text[p.task_index] for p in prompts], f"prompt dataset {name}")
         logger.info("prompts for the policy: %r", lib)
         return lib
+
+
+class PromptSource:
+    """Where a policy's rollout prompts come from, and which demonstration each environment reads.
+
+    The library is, first that applies: one given with :meth:`use_dataset` (a user's dataset, or the one
+    ``lerobot-eval --policy.prompt_dataset_root`` names), else the checkpoint's library that the pre-processor
+    attaches to every observation. :meth:`choose` picks a row per environment by the observation's task text
+    (or ``prompt_task``), then ``prompt_episode`` / ``prompt_sampling``; :meth:`tokens` encodes those rows.
+    """
+
+    #: options that decide which demonstrations the prompts are and how they are cut: the checkpoint's own
+    #: library was made with the saved values, so changing one means reading the prompts from their dataset
+    SOURCE_OPTIONS = ("prompt_dataset_root", "prompt_dataset_repo_id", "max_prompt_steps", "prompt_subsample",
+                      "prompt_library_episodes_per_task")
+    CHOICE_OPTIONS = ("prompt_task", "prompt_episode", "prompt_sampling")
+    FIX = ("lerobot-eval --policy.prompt_dataset_root=<folder of a LeRobotDataset with demonstrations of it> "
+           "(Python: policy.use_prompts(<folder>))")
+
+    def __init__(self, config: ICRTHistatConfig):
+        self.config = config
+        self.library: PromptLibrary | None = None
+        self.checkpoint: tuple[str, str | None] | None = None  # (path, revision) the policy was loaded from
+        self.reset()
+
+    def reset(self) -> None:
+        self._draws = np.random.default_rng(self.config.seed)
+
+    def use_dataset(self, dataset_or_root, *, repo_id: str | None = None, episodes: list[int] | None = None,
+                    preprocessor=None) -> PromptLibrary:
+        """Read the prompts from a local dataset (:meth:`PromptLibrary.from_dataset`), normalised with the
+        checkpoint's pre-processor unless ``preprocessor`` is given."""
+        path, revision = self.checkpoint or (None, None)
+        if self.config.pretrained_path is not None:
+            path = str(self.config.pretrained_path)
+        self.library = PromptLibrary.from_dataset(self.config, dataset_or_root, repo_id=repo_id, episodes=episodes,
+                                                  preprocessor=preprocessor, pretrained_path=path, revision=revision)
+        return self.library
+
+    def honour_options(self, saved: ICRTHistatConfig) -> None:
+        """Compare the (overridden) config with the checkpoint's saved one; act on or refuse what changed."""
+        cfg = self.config
+
+        def value(c, name):
+            v = getattr(c, name, None)
+            return os.path.normpath(os.path.expanduser(str(v))) if name == "prompt_dataset_root" and v else v
+
+        changed = [n for n in self.SOURCE_OPTIONS if value(cfg, n) != value(saved, n)]
+        flags = lambda names: ", ".join(f"--policy.{n}={getattr(cfg, n)}" for n in names)  # noqa: E731
+        if not cfg.use_prompt:
+            asked = changed + [n for n in self.CHOICE_OPTIONS if value(cfg, n) != value(saved, n)]
+            if asked:
+                raise PromptBankError(
+                    f"{flags(asked)}: this checkpoint was trained without prompts (use_prompt=false, the "
+                    "BC-Transformer baseline), so prompt options cannot be honoured; drop them, or evaluate a "
+                    "checkpoint trained with prompts"
+                )
+            return
+        root, repo_id = cfg.prompt_dataset_root, cfg.prompt_dataset_repo_id
+        if "prompt_dataset_repo_id" in changed and "prompt_dataset_root" not in changed:
+            root = None  # a new repo id alone: LeRobot's local copy of it, not the training dataset's folder
+        elif "prompt_dataset_root" in changed and "prompt_dataset_repo_id" not in changed:
+            repo_id = None  # the training dataset's name would mislabel another folder
+        if not changed:
+            # A new prompt_episode: read it from the prompt dataset when that is here (the checkpoint's library
+            # holds only the first few episodes per task); otherwise choose() looks for it in the library.
+            on_disk = root is not None and os.path.isfile(os.path.join(os.path.expanduser(root), "meta", "info.json"))
+            if cfg.prompt_episode is None or cfg.prompt_episode == saved.prompt_episode or not on_disk:
+                return
+            changed = ["prompt_episode"]
+        try:
+            self.use_dataset(root, repo_id=repo_id)
+        except PromptBankError as e:
+            raise PromptBankError(f"{flags(changed)}: cannot take the prompts from that dataset: {e}") from e
+
+    def candidates(self, batch: dict[str, Any], device=None) -> tuple[dict[str, Any], str]:
+        """The library to choose from (``prompt.*`` entries) and a description of it."""
+        if self.library is not None:
+            return self.library.batch(device), self.library.source
+        if f"{PROMPT}task" not in batch:
+            raise PromptBankError(
+                "the observation carries no prompt library and the policy holds none: pass the observation through "
+                "the icrt_histat pre-processor saved with the checkpoint (lerobot-eval does), or give the policy "
+                "prompt demonstrations with policy.use_prompts(<dataset root>) (lerobot-eval: "
+                "--policy.prompt_dataset_root=<dataset root>)"
+            )
+        return batch, "checkpoint's prompt library"
+
+    def choose(self, batch: dict[str, Any], n: int) -> Tensor:
+        """Library rows ``(n,)`` of the prompt each environment reads."""
+        cfg = self.config
+        lib, source = self.candidates(batch)
+        texts = [t.strip() for t in lib[f"{PROMPT}task"]]
+        episodes = lib[f"{PROMPT}episode_index"].tolist()
+        tasks = batch.get("task")
+        tasks = [tasks] * n if isinstance(tasks, str) else list(tasks) if tasks is not None else [None] * n
+        rows = []
+        for text in tasks:
+            text = (cfg.prompt_task or text or "").strip()
+            if not text:
+                if len(set(texts)) != 1:
+                    raise PromptBankError(
+                        f"the observation carries no task text and the {source} holds {sorted(set(texts))}; "
+                        "set --policy.prompt_task"
+                    )
+                text = texts[0]
+            cands = [i for i, t in enumerate(texts) if t == text]
+            if not cands:
+                raise PromptBankError(
+                    f"the {source} has no episode for task {text!r}; its tasks are {sorted(set(texts))}. Give the "
+                    f"policy demonstrations of this task: {self.FIX}; or pass --policy.prompt_task=<one of them>"
+                )
+            if cfg.prompt_episode is not None:
+                pick = [i for i in cands if episodes[i] == cfg.prompt_episode]
+                if not pick:
+                    raise PromptBankError(
+                        f"--policy.prompt_episode={cfg.prompt_episode} is not among the prompt demonstrations of "
+                        f"task {text!r} in the {source} (episodes {[episodes[i] for i in cands]}); pick one of "
+                        f"those, or take the prompts from the dataset that holds it: {self.FIX}"
+                    )
+                rows.append(pick[0])
+            elif cfg.prompt_sampling == "random":
+                rows.append(cands[int(self._draws.integers(len(cands)))])
+            else:
+                rows.append(cands[0])
+        return torch.tensor(rows, dtype=torch.long)
+
+    def tokens(self, model, batch: dict[str, Any], n: int, device) -> tuple[Tensor, Tensor]:
+        """Prompt tokens ``(n, P, d_model)`` and validity ``(n, P)`` of the chosen rows (empty without prompts)."""
+        if not self.config.use_prompt:
+            return (torch.zeros(n, 0, self.config.d_model, device=device),
+                    torch.zeros(n, 0, dtype=torch.bool, device=device))
+        rows = self.choose(batch, n).to(device)
+        lib, _ = self.candidates(batch, device)
+        prompt = {k: v.index_select(0, rows) for k, v in split_prompt(lib).items() if isinstance(v, Tensor)}
+        p_x, p_valid, _ = model.prompt_tokens(prompt, with_losses=False)
+        return p_x, p_valid
