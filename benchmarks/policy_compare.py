@@ -70,6 +70,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from _machine import cpu_model  # benchmarks/_machine.py (the script's own folder is on sys.path)
+from lerobot_histat.suite.lerobot_cli import run_logged  # noqa: E402  (offline env, log file, error with its tail)
 
 logger = logging.getLogger("policy_compare")
 
@@ -423,31 +424,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 # --- running -----------------------------------------------------------------------------------------
-def _env(threads: int | None = None) -> dict[str, str]:
-    env = dict(os.environ)
-    env.update(HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1", WANDB_MODE="disabled",
-               TOKENIZERS_PARALLELISM="false")
-    if threads:
-        env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = str(threads)
-    env.setdefault("MUJOCO_GL", "egl")
-    env.setdefault("PYOPENGL_PLATFORM", "egl")
-    return env
-
-
-def run_logged(cmd: list[str], log: Path, threads: int | None = None) -> float:
-    """Run ``cmd`` with its output in ``log``; wall seconds, or an error with the log's tail."""
-    t0 = time.perf_counter()
-    with open(log, "w") as f:
-        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=_env(threads),
-                            check=False).returncode
-    wall = time.perf_counter() - t0
-    if rc != 0:
-        tail = log.read_text(errors="replace")[-4000:]
-        raise RuntimeError(f"command failed (rc={rc}, log {log}):\n{shlex.join(cmd)}\n"
-                           f"--- log tail ---\n{tail}")
-    return wall
-
-
 def _rm(path: Path) -> None:
     if path.exists():
         subprocess.run(["rm", "-rf", str(path)], check=True)

@@ -97,9 +97,26 @@ def gemm_rate(m: int, k: int, n: int, dtype, device: str, seconds: float = 1.0) 
     return 2 * m * k * n * reps / (time.perf_counter() - t0) / 1e9
 
 
+def native_dtypes(device: str) -> list:
+    """The dtypes worth timing: fp32 always, bf16 only where the hardware multiplies it (a GPU, or a CPU with
+    AMX / AVX512-BF16). Elsewhere bf16 GEMMs are emulated: a 4096^3 one took more than 10 minutes on an AMD
+    EPYC with AVX2 only, and would measure the emulation, not the machine."""
+    return [torch.float32, torch.bfloat16] if device != "cpu" or native_bf16() else [torch.float32]
+
+
+def cpu_features() -> list[str]:
+    """The matmul-relevant instruction-set flags of this CPU (from /proc/cpuinfo)."""
+    try:
+        flags = next((ln.split(":", 1)[1].split() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                      if ln.startswith("flags")), [])
+    except OSError:
+        return []
+    return sorted(f for f in set(flags) if f.startswith(("avx", "amx", "fma")))
+
+
 def matmul_rates(device: str, d_model: int, tokens: int) -> dict:
     out = {}
-    for dtype in (torch.float32, torch.bfloat16):
+    for dtype in native_dtypes(device):
         name = str(dtype).split(".")[-1]
         out[name] = {
             "square_4096": gemm_rate(4096, 4096, 4096, dtype, device, 2.0),
@@ -251,13 +268,16 @@ def main(argv: list[str] | None = None) -> int:
         configs["icrt_histat, state, bf16 autocast"] = ("icrt_histat", policy_args, state, True)
         configs["LeRobot ACT, state, bf16 autocast"] = ("act", act_args, state, True)
     info = {"cpu": cpu_model(platform.processor() or "unknown"), "cores": os.cpu_count(), "threads": args.threads,
-            "torch": torch.__version__, "device": args.device, "load_average_start": list(os.getloadavg())}
+            "cpu_features": cpu_features(), "torch": torch.__version__, "device": args.device,
+            "load_average_start": list(os.getloadavg())}
     print(f"machine: {info['cpu']}, {info['cores']} cores, {args.threads} torch threads, load {info['load_average_start']}")
     d_model = next((int(a.split("=")[1]) for a in policy_args if a.startswith("--policy.d_model=")), 256)
     rates = matmul_rates(args.device, d_model, tokens=bs * 32)
     fp32 = rates["float32"]["best"]
-    print(f"matmul rate fp32: {fp32:.0f} GFLOP/s (4096^2 {rates['float32']['square_4096']:.0f}); bf16 best "
-          f"{rates['bfloat16']['best']:.0f} GFLOP/s")
+    bf16 = (f"bf16 best {rates['bfloat16']['best']:.0f} GFLOP/s" if "bfloat16" in rates
+            else "bf16 not timed (emulated on this CPU)")
+    print(f"matmul rate fp32: {fp32:.0f} GFLOP/s (4096^2 {rates['float32']['square_4096']:.0f}); {bf16}; "
+          f"CPU features {' '.join(info['cpu_features']) or 'unknown'}")
 
     rows = {}
     for name, (ptype, pargs, (root, repo_id), amp) in configs.items():
@@ -305,7 +325,8 @@ def main(argv: list[str] | None = None) -> int:
                      + (f"{lt['samples_per_s']:.1f} | {lt['data_s']:.3f} / {lt['updt_s']:.3f} | "
                         f"{lt['speedup_vs_baseline']:.1f}x |" if lt else "- | - | - |"))
     md = (f"Machine: {info['cpu']}, {info['cores']} cores, {args.threads} torch threads, {args.device}; "
-          f"fp32 matmul rate {fp32:.0f} GFLOP/s, bf16 {rates['bfloat16']['best']:.0f} GFLOP/s; batch {bs}; "
+          f"CPU features {' '.join(info['cpu_features']) or 'unknown'}; fp32 matmul rate {fp32:.0f} GFLOP/s, {bf16}; "
+          f"batch {bs}; "
           f"load average {info['load_average_start']} -> {info['load_average_end']}.\n"
           f"Command: `{result['command']}`. Baseline: {args.baseline_samples_per_s:.0f} samples/s.\n\n" + "\n".join(lines) + "\n")
     args.out.with_suffix(".md").write_text(md)

@@ -77,16 +77,18 @@ fi
 done_stage train
 
 CKPT="$TRAIN_DIR/checkpoints/last/pretrained_model"
-stage "3/3 evaluate ${EVAL_EPISODES} new episodes with lerobot-eval -> ${EVAL_DIR}"
+# Test seeds (lerobot_histat/seeds.py): no choice of the demo's defaults was made on them.
+EVAL_SEED=$($BIN/python -c "from lerobot_histat.seeds import first_seed; print(first_seed('test'))")
+stage "3/3 evaluate ${EVAL_EPISODES} new episodes with lerobot-eval (test seeds from ${EVAL_SEED}) -> ${EVAL_DIR}"
 rm -rf "$EVAL_DIR"
 $BIN/lerobot-eval --policy.path="$CKPT" "${ENV_ARGS[@]}" \
   --eval.n_episodes="$EVAL_EPISODES" --eval.batch_size=10 --policy.device="$DEVICE" \
-  --output_dir="$EVAL_DIR" --seed=100000
+  --output_dir="$EVAL_DIR" --seed="$EVAL_SEED"
 done_stage eval
 
-$BIN/python - "$EVAL_DIR" "$CKPT" "$((SECONDS - T0))" <<'PY'
+$BIN/python - "$EVAL_DIR" "$CKPT" "$((SECONDS - T0))" "$EVAL_SEED" <<'PY'
 import json, pathlib, sys
-eval_dir, ckpt, total = pathlib.Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+eval_dir, ckpt, total, seed = pathlib.Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 info = json.loads((eval_dir / "eval_info.json").read_text())
 overall = info.get("overall", info.get("aggregated", {}))
 sr = overall.get("pc_success")
@@ -108,7 +110,7 @@ print("\n=== demo finished in %d s (record + train + eval) ===" % total)
 if sr is not None and n:
     k = round(sr * n / 100)
     lo, hi = wilson(k, n)
-    print(f"success rate : {k}/{n} = {sr:.1f}% on new episodes (seeds from 100000; 95% Wilson interval "
+    print(f"success rate : {k}/{n} = {sr:.1f}% on new episodes (test seeds from {seed}; 95% Wilson interval "
           f"{100 * lo:.1f}-{100 * hi:.1f}%)")
 else:
     print(f"eval summary : {overall}")

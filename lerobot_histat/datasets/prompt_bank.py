@@ -184,13 +184,6 @@ class PromptBank:
                                   f"(known task indices: {sorted(self.episodes_by_task)})")
         return eps
 
-    def all_actions(self) -> tuple[Tensor, Tensor]:
-        """All actions ``(N, A)`` (unnormalised) and their episode indices ``(N,)`` (for tokenizer fitting)."""
-        ep = np.empty(len(self.arrays["action"]), dtype=np.int64)
-        for e, f in self.episode_from.items():
-            ep[f - self._index0 : f - self._index0 + self.episode_len[e]] = e
-        return torch.from_numpy(self.arrays["action"]), torch.from_numpy(ep)
-
     # -- sampling ------------------------------------------------------------------------------------
     def sample_episode(self, query_episode: int, task_index: int) -> int:
         """A uniformly drawn episode of ``task_index`` other than ``query_episode``."""

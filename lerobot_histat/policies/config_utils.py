@@ -40,3 +40,15 @@ def check_dataset_features(config, meta) -> None:
                 f"feature {key!r} has shape {tuple(feats[key].shape)} in dataset {meta.repo_id!r} but "
                 f"{tuple(ft.shape)} in the policy config; they must match (resize the data or retrain)"
             )
+
+
+def check_config_class(policy, config, config_class) -> None:
+    """``from_pretrained`` builds the config from config.json's "type" and hands it over unchecked: refuse a
+    config of another policy type, naming the class that loads it."""
+    if not isinstance(config, config_class):
+        other = getattr(config, "type", "?")
+        raise TypeError(
+            f"{type(policy).__name__} needs an {config_class.__name__} (policy type {policy.name!r}), got "
+            f"{type(config).__name__} (policy type {other!r}); load that checkpoint with its own class: "
+            f"lerobot.policies.factory.get_policy_class({other!r}).from_pretrained(path)"
+        )

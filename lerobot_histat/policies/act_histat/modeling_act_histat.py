@@ -70,7 +70,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_histat.compat import missing_internal_error
 from lerobot_histat.policies.act_histat.configuration_act_histat import ACTHistatConfig
-from lerobot_histat.policies.config_utils import check_dataset_features
+from lerobot_histat.policies.config_utils import check_config_class, check_dataset_features
 from lerobot_histat.policies.model_card import PolicyCardSpec, build_model_card
 from lerobot_histat.policies.tokenizer_setup import fit_if_needed, with_tokenizer_group
 from lerobot_histat.tokenizers.base import ActionTokenizer, TokenizerOutput, make_tokenizer
@@ -126,14 +126,7 @@ class ACTHistatPolicy(ACTPolicy):
 
     def __init__(self, config: ACTHistatConfig, dataset_stats: dict[str, dict[str, Any]] | None = None,
                  dataset_meta=None, **kwargs):
-        if not isinstance(config, ACTHistatConfig):
-            # from_pretrained builds the config from config.json's "type" and hands it over unchecked.
-            other = getattr(config, "type", "?")
-            raise TypeError(
-                f"ACTHistatPolicy needs an ACTHistatConfig (policy type 'act_histat'), got "
-                f"{type(config).__name__} (policy type {other!r}); load that checkpoint with its own class: "
-                f"lerobot.policies.factory.get_policy_class({other!r}).from_pretrained(path)"
-            )
+        check_config_class(self, config, ACTHistatConfig)
         self._build_act(config)  # validate_features, LeRobot's ACT model without the cVAE, reset()
         if dataset_meta is not None:
             check_dataset_features(self.config, dataset_meta)

@@ -49,30 +49,27 @@ class ICRTHistatConfig(PreTrainedConfig):
     Prompts are shared: the ``B`` query windows of a batch read ``ceil(B_task / queries_per_prompt)``
     prompts per task (other episodes of that task), each encoded once.
 
-    Args (the ones most likely to change):
+    Args (why each default was chosen, with the measurements: ``results/learning_history.md``):
+        n_obs_steps: observations per token; must be 1 (the query window is ``n_query_steps``).
         n_query_steps: query window N (steps) per training sample, and the longest query history a rollout
             keeps.
-        chunk_size: actions predicted per query observation (ICRT: 16; 8 here, which generalised better on
-            our PickCube demonstrations: 69% vs 62% of 100 new episodes, see the README).
-        n_action_steps: steps between two chunk predictions (the network runs once per n_action_steps;
-            4 by default: with the temporal ensemble it gave the same success as 1 -- 90 vs 88 of 100 new
-            PickCube episodes -- at a quarter of the network calls).
-        temporal_ensemble_coeff: ``None`` = plain chunk queue (the next action of the newest chunk).
-            Otherwise the action executed at time t is the weighted mean of all stored chunks' predictions
-            for t with weights ``exp(-coeff * i)``, ``i = 0`` for the OLDEST prediction (ACT's convention),
-            also with ``n_action_steps > 1``. ICRT weights newer predictions more (``exp(0.05 i)`` over its
-            queue, oldest first), which is ``coeff = -0.05`` here.
-        d_model, n_layers, n_heads, dropout: decoder size (CPU-friendly default; paper scale is
-            768 / 12 / 12). Dropout 0: it scored like 0.1 on PickCube (66 vs 59-69 of 100 new episodes at
-            200 demos; 0.2 vs 0.1 at 500: 90 vs 88, ``results/learning_debug.md``), and a CPU step
-            without it is about 9% faster.
-        optimizer_lr, use_scheduler: AdamW (fused kernel) at 3e-4, cosine-decayed to 3e-5 over the run
-            after a short warm-up (LeRobot scales ``scheduler_warmup_steps``/``scheduler_decay_steps`` down
-            to ``--steps`` when the run is shorter than ``scheduler_decay_steps``, default 100k). On 500
-            PickCube demonstrations, 3000 steps: 170/200 new episodes, against 164/200 at a constant 3e-4
-            and 162/200 at a constant 1e-4 (the previous default; ``results/learning_debug.md``).
+        chunk_size: actions predicted per query observation (ICRT: 16; 8 here).
+        n_action_steps: steps between two chunk predictions (the network runs once per n_action_steps).
+        normalization_mapping: LeRobot's normalisation per feature type (mean/std for all; prompts are
+            normalised with the same statistics).
+        d_model, n_layers, n_heads: decoder width, depth and attention heads (CPU-friendly default; the paper
+            scale is 768 / 12 / 12).
+        ffn_hidden: SwiGLU hidden width; None = about 8/3 d_model, rounded up to a multiple of 64.
+        dropout: dropout in the decoder's attention and feed-forward outputs.
         max_seq_len: longest token sequence (2 tokens per step); configs whose
             ``2 * (max_prompt_steps + n_query_steps)`` does not fit are refused.
+        state_noise_std: Gaussian noise (normalised units) added to the state inputs in training; 0 = off.
+        vision_backbone: camera encoder (``resnet18``; the only one built).
+        pretrained_backbone_weights: path to a local ResNet-18 ``state_dict`` file (``.pt``/``.pth`` or
+            ``.safetensors``) or None (trained from scratch). Never downloaded.
+        image_feature_dim: per-camera feature width after the backbone's projection.
+        state_hidden_dim: hidden width of the MLP that embeds the concatenated state vectors.
+        backbone_group_norm: GroupNorm instead of BatchNorm in the ResNet (trained from scratch, small batches).
         tokenizer: action tokenizer config (``--policy.tokenizer.type=histat|lipvq|vq|lfq|fast|bin|mlp``);
             ``tokenizer.action_dim`` is set from the dataset's action feature.
         detach_action_tokens: stop gradients from the policy loss into the tokenizer (LipVQ-VAE / the
@@ -80,6 +77,8 @@ class ICRTHistatConfig(PreTrainedConfig):
             (histat, lipvq, vq, lfq). ``mlp`` (ICRT's action encoder), ``bin`` and ``fast`` have no loss that
             trains their embeddings (the policy loss does), so for them it is forced to False.
         tokenizer_lr, tokenizer_weight_decay: the tokenizer's own AdamW param group (LipVQ-VAE: 1e-3/1e-4).
+        action_proj_hidden_dim: hidden width of the MLP from the tokenizer's embedding to an action token.
+        head_hidden_dim: hidden width of the MLP head from a decoder state to an action chunk.
         use_prompt: False gives the BC-Transformer baseline (no prompt, same code path).
         max_prompt_steps, prompt_subsample: cap on prompt length; longer prompts are subsampled uniformly
             over the whole episode (``'uniform'``, keeps first and last frames) or cut to the first
@@ -91,16 +90,27 @@ class ICRTHistatConfig(PreTrainedConfig):
             --policy.path=CKPT``) set to another local LeRobotDataset, the prompts come from it
             (``ICRTHistatPolicy.use_prompts``) instead of the checkpoint's own, e.g. demonstrations of a task
             the checkpoint never saw; a folder that is not a LeRobotDataset is an error.
-        queries_per_prompt: training query windows (of one task) that share one prompt.
-        prompt_library_episodes_per_task: demonstrations per task the checkpoint keeps for inference (in the
-            pre-processor's state), so ``lerobot-eval --policy.path=...`` needs no dataset on disk.
         prompt_task: task text whose demonstration prompts the policy, instead of the observation's task text.
         prompt_episode: force this episode index as the prompt (must belong to the task).
         prompt_sampling: ``'first'`` = lowest episode index of the task; ``'random'`` = a seeded draw per
             ``reset()``.
+        queries_per_prompt: training query windows (of one task) that share one prompt.
+        prompt_library_episodes_per_task: demonstrations per task the checkpoint keeps for inference (in the
+            pre-processor's state), so ``lerobot-eval --policy.path=...`` needs no dataset on disk.
         seed: seed of the prompt sampler (each training process derives its own stream from seed + rank).
-        pretrained_backbone_weights: path to a local ResNet-18 ``state_dict`` file (``.pt``/``.pth`` or
-            ``.safetensors``) or None (trained from scratch). Never downloaded.
+        ema_decay: moving average of the weights used for inference (0 = off); lerobot-train updates it
+            after every optimizer step.
+        temporal_ensemble_coeff: ``None`` = plain chunk queue (the next action of the newest chunk).
+            Otherwise the action executed at time t is the weighted mean of all stored chunks' predictions
+            for t with weights ``exp(-coeff * i)``, ``i = 0`` for the OLDEST prediction (ACT's convention),
+            also with ``n_action_steps > 1``. ICRT weights newer predictions more (``exp(0.05 i)`` over its
+            queue, oldest first), which is ``coeff = -0.05`` here.
+        optimizer_lr, optimizer_weight_decay, optimizer_grad_clip_norm: AdamW (PyTorch's fused kernel,
+            ``policies/optim.py``) learning rate, weight decay (matrices and embedding tables; not norms and
+            biases) and gradient-norm clip.
+        use_scheduler, scheduler_warmup_steps, scheduler_decay_steps: cosine decay to a tenth of the lr
+            after a linear warm-up (LeRobot's ``CosineDecayWithWarmupSchedulerConfig``; None = 100k steps,
+            and LeRobot scales warm-up and decay down to ``--steps`` when the run is shorter).
     """
 
     # Input / output structure.
@@ -127,13 +137,11 @@ class ICRTHistatConfig(PreTrainedConfig):
     max_seq_len: int = 256
 
     # Observation encoder.
-    # Gaussian noise (normalised units) added to state inputs in training; 0 = off.
     state_noise_std: float = 0.0
     vision_backbone: str = "resnet18"
     pretrained_backbone_weights: str | None = None
     image_feature_dim: int = 128
     state_hidden_dim: int = 256
-    # GroupNorm instead of BatchNorm in the ResNet (trained from scratch with small batches).
     backbone_group_norm: bool = True
 
     # Action tokens.
@@ -158,7 +166,7 @@ class ICRTHistatConfig(PreTrainedConfig):
     prompt_library_episodes_per_task: int = 4
     seed: int = 1000
 
-    # Moving average of the weights for inference (0 = off); lerobot-train updates it after every step.
+    # Moving average of the weights for inference.
     ema_decay: float = 0.0
 
     # Inference.

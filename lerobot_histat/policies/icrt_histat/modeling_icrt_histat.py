@@ -46,7 +46,7 @@ from lerobot_histat.policies.icrt_histat.configuration_icrt_histat import (
 from lerobot_histat.policies.icrt_histat.processor_icrt_histat import ACTION_TIMESTAMPS, PROMPT_INDEX
 from lerobot_histat.policies.icrt_histat.prompts import PromptLibrary, PromptSource, split_prompt
 from lerobot_histat.policies.icrt_histat.rollout import ChunkEnsembler, ICRTRollout, interleave, predict_chunk
-from lerobot_histat.policies.config_utils import check_dataset_features
+from lerobot_histat.policies.config_utils import check_config_class, check_dataset_features
 from lerobot_histat.policies.model_card import build_model_card
 from lerobot_histat.policies.observation_encoder import ObservationEncoder, mlp
 from lerobot_histat.policies.tokenizer_setup import fit_if_needed, with_tokenizer_group
@@ -186,14 +186,7 @@ class ICRTHistatPolicy(PreTrainedPolicy):
     name = "icrt_histat"
 
     def __init__(self, config: ICRTHistatConfig, dataset_meta=None, dataset_stats=None, **kwargs):
-        if not isinstance(config, ICRTHistatConfig):
-            # from_pretrained builds the config from config.json's "type" and hands it over unchecked.
-            other = getattr(config, "type", "?")
-            raise TypeError(
-                f"ICRTHistatPolicy needs an ICRTHistatConfig (policy type 'icrt_histat'), got "
-                f"{type(config).__name__} (policy type {other!r}); load that checkpoint with its own class: "
-                f"lerobot.policies.factory.get_policy_class({other!r}).from_pretrained(path)"
-            )
+        check_config_class(self, config, ICRTHistatConfig)
         super().__init__(config)
         config.validate_features()
         self.config = config
