@@ -12,7 +12,7 @@ cd "$(dirname "$0")/.."
 
 EPISODES=${DEMO_ICL_EPISODES:-200}          # per training pair
 PROMPT_EPISODES=${DEMO_ICL_PROMPT_EPISODES:-5}  # per pair, all nine, other seeds
-STEPS=${DEMO_ICL_STEPS:-4000}
+STEPS=${DEMO_ICL_STEPS:-5000}
 # Prompt frames, evenly spaced over the demonstration (first and last kept); 48 = the policy default, which
 # holds a whole CubeToZone demonstration (about 47 steps). 16 costs about half per training step.
 PROMPT_STEPS=${DEMO_ICL_PROMPT_STEPS:-48}

@@ -1,12 +1,13 @@
 """The seed ranges, in one place: which simulator seeds may be used for what.
 
-Every env reset in this package, its scripts and its benchmarks draws its seed from one of these ranges,
-so that no figure we report was measured on seeds a choice was made on:
+Recordings, policy evaluations and expert checks in this package, its scripts and its benchmarks draw their
+seeds from these ranges, so that no figure we report was measured on seeds a choice was made on:
 
 - ``demonstrations``: expert episodes that become training data (episode ``i`` uses ``start + i``);
 - ``validation``: every choice (learning rate, defaults, steps, early stopping, which run to keep);
 - ``test``: reported figures only, looked at after the configuration is frozen;
-- ``prompts``: demonstrations handed to an in-context policy at evaluation (layouts no rollout uses).
+- ``prompts``: demonstrations handed to an in-context policy at evaluation (layouts no rollout uses);
+- ``expert_checks``: the scripted experts' own success measurements (``lerobot-histat experts``).
 
 Ranges are ``SPAN`` seeds wide and disjoint (checked on import). A task family that needs a second block
 inside a range (e.g. held-out pairs) offsets within it: CubeToZone's held-out pairs use ``start + 50_000``.
@@ -21,6 +22,7 @@ SEEDS: dict[str, int] = {
     "validation": 100_000,
     "test": 200_000,
     "prompts": 500_000,
+    "expert_checks": 900_000,
 }
 
 

@@ -89,3 +89,22 @@ def test_tiny_profile_records_trains_evaluates_resumes_and_writes_tables(tmp_pat
     assert (tmp_path / "results" / "success.png").stat().st_size > 1000
     rows = json.loads((tmp_path / "results" / "tables.json").read_text())
     assert any(r.get("table") == "runtime" and r["tokenizer"] == "histat" for r in rows)
+
+
+def test_seed_ranges_are_disjoint_and_refuse_to_spill():
+    from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
+    from lerobot_histat.seeds import SEEDS, SPAN, first_seed, purpose_of, seeds
+
+    starts = sorted(SEEDS.values())
+    assert all(b - a >= SPAN for a, b in zip(starts, starts[1:]))
+    assert seeds("test", 3) == [200000, 200001, 200002] and purpose_of(200002) == "test"
+    assert purpose_of(first_seed("validation") + SPAN - 1) == "validation"
+    with pytest.raises(ValueError, match="do not fit"):
+        seeds("validation", 10, offset=SPAN - 5)
+    with pytest.raises(ValueError, match="in no range"):
+        purpose_of(-1)
+    with pytest.raises(ValueError, match="unknown seed range"):
+        first_seed("training")
+    # the in-context family reads the same ranges
+    assert CUBE_TO_ZONE.seeds["test"] == first_seed("test")
+    assert CUBE_TO_ZONE.seeds["prompt_demos"] == first_seed("prompts")

@@ -1,0 +1,92 @@
+"""Why a CubeToZone policy fails: at the first gripper-close command of each rollout, which cube is nearest
+the TCP (in the horizontal plane) and how far it is.
+
+If the nearest cube is the prompt's cube in most rollouts but a few centimetres away, the prompt was read
+and the grasp is imprecise; if the nearest cube is the target about a third of the time (chance with three
+cubes) and far from every cube, the policy closes between cubes: it did not read which cube to take.
+Validation seeds only (``lerobot_histat.seeds``): this is a tool for choosing, not for reporting.
+
+    python benchmarks/icl_grasp_diagnosis.py --checkpoint CKPT --prompt_root outputs/icl/data/prompts \\
+        --column trained --per_pair 2 --out results/icl/grasp_diagnosis.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
+from lerobot_histat.seeds import first_seed
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from icl_table import env_config, load  # noqa: E402  (the same loading and env as the table)
+
+OFFSETS_AT = 30  # environment_state: 21 cube pose values and 9 zone centre values, then TCP -> cube (3 each)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--prompt_root", required=True)
+    p.add_argument("--prompt_repo_id", default="local/icl_prompts")
+    p.add_argument("--column", choices=("trained", "held_out"), default="trained")
+    p.add_argument("--per_pair", type=int, default=2)
+    p.add_argument("--oracle", action="store_true", help="the checkpoint reads the pair's one-hots (task_in_state)")
+    p.add_argument("--out", type=Path, default=None)
+    a = p.parse_args(argv)
+    from lerobot.envs.factory import make_env_pre_post_processors
+    from lerobot.envs.utils import preprocess_observation
+
+    policy, pre, post = load(a.checkpoint)
+    if policy.config.use_prompt:
+        policy.use_prompts(a.prompt_root, repo_id=a.prompt_repo_id)
+    pairs = CUBE_TO_ZONE.train if a.column == "trained" else CUBE_TO_ZONE.held_out
+    base = first_seed("validation") + (0 if a.column == "trained" else 50_000)
+    rows = []
+    for k, v in enumerate(pairs):
+        cfg = dataclasses.replace(env_config(a.oracle), task=v.task, terminate_on_success=False, features={},
+                                  features_map={})
+        env_pre, env_post = make_env_pre_post_processors(env_cfg=cfg, policy_cfg=policy.config)
+        env = cfg.make_single_env(render_mode=None)
+        target = CUBE_TO_ZONE.cubes.index(v.cube)
+        for seed in range(base + 1000 * k, base + 1000 * k + a.per_pair):
+            obs, _ = env.reset(seed=seed)
+            policy.reset()
+            row = {"pair": v.task, "seed": seed, "closed_at": None}
+            for t in range(cfg.episode_length):
+                batch = preprocess_observation({key: val[None] for key, val in obs.items()})
+                batch["task"] = [env.task_description]
+                with torch.inference_mode():
+                    action = post(policy.select_action(pre(env_pre(batch))))
+                action = env_post({"action": action})["action"][0].numpy()
+                if action[-1] < 0:  # the first close command
+                    es = obs["environment_state"]
+                    d = [float(np.linalg.norm(es[OFFSETS_AT + 3 * i: OFFSETS_AT + 3 * i + 2])) for i in range(3)]
+                    row.update(closed_at=t, nearest=CUBE_TO_ZONE.cubes[int(np.argmin(d))], target=v.cube,
+                               xy_to_target_cm=100 * d[target], xy_to_nearest_cm=100 * min(d))
+                    break
+                obs, *_ = env.step(action)
+            rows.append(row)
+            print(row, flush=True)
+        env.close()
+    closed = [r for r in rows if r["closed_at"] is not None]
+    summary = {"checkpoint": a.checkpoint, "column": a.column, "episodes": len(rows), "closed": len(closed),
+               "nearest_is_target": sum(r["nearest"] == r["target"] for r in closed),
+               "median_xy_to_target_cm": float(np.median([r["xy_to_target_cm"] for r in closed])) if closed else None,
+               "median_xy_to_nearest_cm": float(np.median([r["xy_to_nearest_cm"] for r in closed])) if closed else None,
+               "command": " ".join(sys.argv), "rows": rows}
+    print(json.dumps({k: v for k, v in summary.items() if k != "rows"}))
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(summary, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
