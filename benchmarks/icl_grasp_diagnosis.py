@@ -22,7 +22,6 @@ import numpy as np
 import torch
 
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
-from lerobot_histat.seeds import first_seed
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from icl_table import env_config, load  # noqa: E402  (the same loading and env as the table)
@@ -47,7 +46,6 @@ def main(argv=None) -> int:
     if policy.config.use_prompt:
         policy.use_prompts(a.prompt_root, repo_id=a.prompt_repo_id)
     pairs = CUBE_TO_ZONE.train if a.column == "trained" else CUBE_TO_ZONE.held_out
-    base = first_seed("validation") + (0 if a.column == "trained" else 50_000)
     rows = []
     for k, v in enumerate(pairs):
         cfg = dataclasses.replace(env_config(a.oracle), task=v.task, terminate_on_success=False, features={},
@@ -55,7 +53,7 @@ def main(argv=None) -> int:
         env_pre, env_post = make_env_pre_post_processors(env_cfg=cfg, policy_cfg=policy.config)
         env = cfg.make_single_env(render_mode=None)
         target = CUBE_TO_ZONE.cubes.index(v.cube)
-        for seed in range(base + 1000 * k, base + 1000 * k + a.per_pair):
+        for seed in CUBE_TO_ZONE.rollout_seeds("validation", a.column != "trained", k, a.per_pair):
             obs, _ = env.reset(seed=seed)
             policy.reset()
             row = {"pair": v.task, "seed": seed, "closed_at": None}

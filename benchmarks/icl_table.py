@@ -93,8 +93,7 @@ def env_config(task_in_state: bool = False):
 
 def seeds_for(column: str, row: str, k: int, n: int, a) -> list[int]:
     """Seeds of the k-th pair of a cell: from the split's range, the same for every row (paired rows)."""
-    base = CUBE_TO_ZONE.seeds[a.seeds] + (0 if column == "trained" else 50_000)
-    return list(range(base + k * 1000, base + k * 1000 + n))
+    return CUBE_TO_ZONE.rollout_seeds(a.seeds, column != "trained", k, n)
 
 
 def measure_cell(row: str, column: str, a, models: dict, prompt_actions: dict) -> list[EpisodeOutcome]:

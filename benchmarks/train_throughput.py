@@ -129,10 +129,7 @@ def matmul_rates(device: str, d_model: int, tokens: int) -> dict:
 
 def native_bf16() -> bool:
     """Whether this CPU multiplies bf16 in hardware (AMX or AVX512-BF16), as examples/demo.sh checks."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
+    flags = cpu_features()
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 

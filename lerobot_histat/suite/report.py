@@ -69,6 +69,12 @@ def success_table(name: str, all_runs: list[Run], results: dict, profile) -> tup
     return "\n".join(lines) + "\n", rows
 
 
+def finished_main_runs(all_runs: list[Run], results: dict, tok: str, task: str) -> list[Run]:
+    """The finished runs of the main table's "ICRT + <tok>" row on ``task`` (the tokenizer's defaults)."""
+    return [r for r in all_runs if r.config.policy_type == "icrt_histat" and r.task == task
+            and r.config.args == (f"--policy.tokenizer.type={tok}",) and r.run_id in results]
+
+
 def smoothness_table(all_runs: list[Run], results: dict, data_for) -> tuple[str, list[dict]]:
     """Both smoothness forms of the trained tokenizers of the main table's PickCube runs (500 actions of
     the task's demonstrations, normalised as the policy does), next to the paper's Table IX."""
@@ -88,9 +94,7 @@ def smoothness_table(all_runs: list[Run], results: dict, data_for) -> tuple[str,
         for task in TABLES["main"][2]:
             if TASKS[task].family:
                 continue
-            runs = [r for r in all_runs if r.config.tokenizer == tok and r.config.policy_type == "icrt_histat"
-                    and r.task == task and r.config.args == (f"--policy.tokenizer.type={tok}",)
-                    and r.run_id in results]
+            runs = finished_main_runs(all_runs, results, tok, task)
             if not runs:
                 lines.append(f"| {TOKENIZER_LABELS[tok]} | {task} | not run | not run | | "
                              f"{PAPER_SMOOTHNESS[tok]} | 0 |")
@@ -119,9 +123,7 @@ def runtime_table(all_runs: list[Run], results: dict) -> tuple[str, list[dict]]:
     rows = []
     for tok in ("histat", "lipvq"):
         for task in TABLES["main"][2]:
-            done = [results[r.run_id] for r in all_runs if r.config.tokenizer == tok and r.task == task
-                    and r.config.policy_type == "icrt_histat" and r.config.args == (f"--policy.tokenizer.type={tok}",)
-                    and r.run_id in results]
+            done = [results[r.run_id] for r in finished_main_runs(all_runs, results, tok, task)]
             if not done:
                 lines.append(f"| {TOKENIZER_LABELS[tok]} | {task} | not run | not run | 0 | {PAPER_RUNTIME[tok]} |")
                 continue
@@ -187,9 +189,9 @@ def write_report(tables: list[str], all_runs: list[Run], results_dir: Path, prof
         parts.append(md)
         rows += r
     out = Path(results_dir)
-    (out / "tables.md").write_text("\n".join(parts))
-    (out / "tables.json").write_text(json.dumps(rows, indent=1, default=str) + "\n")
     png = plot(rows, out / "success.png")
     if png:
-        (out / "tables.md").write_text("\n".join(parts) + f"\n![success per configuration]({png.name})\n")
+        parts.append(f"![success per configuration]({png.name})\n")
+    (out / "tables.md").write_text("\n".join(parts))
+    (out / "tables.json").write_text(json.dumps(rows, indent=1, default=str) + "\n")
     return out / "tables.md"

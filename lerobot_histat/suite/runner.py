@@ -23,8 +23,6 @@ from lerobot_histat.suite.lerobot_cli import cli, last_checkpoint, read_eval_inf
 from lerobot_histat.suite.plan import TASKS, Run
 
 logger = logging.getLogger(__name__)
-HELD_OUT_OFFSET = 50_000  # CubeToZone's held-out pairs roll out from here inside the test range
-PAIR_STRIDE = 1_000  # each pair's layouts start this far from the previous pair's
 
 
 def _write_json(path: Path, data: dict) -> None:
@@ -112,10 +110,10 @@ class Suite:
         prompt = ([f"--policy.prompt_dataset_root={data['prompt_root']}",
                    f"--policy.prompt_dataset_repo_id={data['prompt_repo_id']}"] if run.config.uses_prompt else [])
         columns = {}
-        for column, pairs, offset in (("trained pairs", CUBE_TO_ZONE.train, 0),
-                                      ("held-out pairs", CUBE_TO_ZONE.held_out, HELD_OUT_OFFSET)):
+        for column, pairs, held_out in (("trained pairs", CUBE_TO_ZONE.train, False),
+                                        ("held-out pairs", CUBE_TO_ZONE.held_out, True)):
             per_pair = math.ceil(p.eval_episodes / len(pairs))
-            cells = [(v.task, test + offset + k * PAIR_STRIDE) for k, v in enumerate(pairs)]
+            cells = [(v.task, CUBE_TO_ZONE.rollout_seeds("test", held_out, k, 1)[0]) for k, v in enumerate(pairs)]
             columns[column] = self._eval_cell(base + env_args + prompt, cells, per_pair, p,
                                               work / f"eval_{column.split()[0]}")
         return columns

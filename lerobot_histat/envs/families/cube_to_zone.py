@@ -20,7 +20,7 @@ from importlib import resources
 
 import numpy as np
 
-from lerobot_histat.seeds import SEEDS
+from lerobot_histat.seeds import SEEDS, first_seed
 
 __all__ = ["CUBE_TO_ZONE", "TaskFamily", "TaskVariant"]
 
@@ -113,6 +113,13 @@ class TaskFamily:
     @property
     def held_out(self) -> list[TaskVariant]:
         return [self.variant(c, z) for c, z in self.held_out_pairs]
+
+    def rollout_seeds(self, purpose: str, held_out: bool, k: int, n: int) -> list[int]:
+        """Seeds of ``n`` rollouts of the ``k``-th pair of the trained (or held-out) column, in the
+        ``purpose`` range of ``lerobot_histat.seeds``: held-out pairs from 50000 into the range, each pair's
+        layouts 1000 after the previous pair's, the same for every row of a table (paired rows)."""
+        start = first_seed(purpose) + (50_000 if held_out else 0) + 1_000 * k
+        return list(range(start, start + n))
 
     def by_description(self, text: str) -> TaskVariant:
         for v in self.variants.values():
