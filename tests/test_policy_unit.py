@@ -21,6 +21,7 @@ from lerobot_histat.policies.icrt_histat import (
     find_context_step,
     use_prompts,
 )
+from lerobot_histat.policies.icrt_histat.processor_icrt_histat import find_prompt_normalizer
 from lerobot_histat.policies.icrt_histat.modeling_icrt_histat import interleave
 from lerobot_histat.policies.observation_encoder import ObservationShapeError
 from lerobot_histat.tokenizers.base import TokenizerConfig
@@ -351,6 +352,35 @@ def test_save_load_roundtrip_keeps_fit_and_prompt_library(state_ds, tmp_path):
         p.reset()
         acts.append(torch.stack([p.select_action(_obs(frames[t], pp)) for t in range(3)]))
     torch.testing.assert_close(acts[0], acts[1], atol=1e-6, rtol=0)
+
+
+def test_saving_the_preprocessor_reads_no_dataset_and_a_new_library_is_normalised_again(state_ds, tmp_path,
+                                                                                        monkeypatch):
+    """The factory builds the prompt library of a training pipeline; get_config/state_dict/save only write it.
+    The prompt normaliser's cache follows the library's version, not object identity."""
+    import lerobot.datasets.lerobot_dataset as lerobot_dataset
+
+    _, pre, _ = _policy(state_ds, _cfg("mlp"))
+    step = find_context_step(pre)
+    frame = LeRobotDataset(state_ds.repo_id, root=state_ds.root)[0]
+    first = _obs(frame, pre)["prompt.action"].clone()
+
+    def no_dataset(*a, **k):
+        raise AssertionError("saving the pre-processor opened a dataset")
+
+    monkeypatch.setattr(lerobot_dataset, "LeRobotDataset", no_dataset)
+    monkeypatch.setattr(PromptBank, "from_repo", no_dataset)
+    pre.save_pretrained(tmp_path / "ckpt")
+    assert (tmp_path / "ckpt").is_dir() and step.state_dict()["prompt.action"].shape[0] == len(step.library_tasks)
+    torch.testing.assert_close(_obs(frame, pre)["prompt.action"], first)  # same library: cached result
+
+    bank = step.bank()  # already open: no dataset is read
+    other = [bank.get_episode(e) for e in sorted(bank.episode_len)[-2:]]
+    use_prompts(pre, prompts=other, tasks=[bank.task_text[p.task_index] for p in other])
+    again = _obs(frame, pre)["prompt.action"]
+    want = find_prompt_normalizer(pre).normalize_prompts(
+        {"prompt.action": torch.nn.utils.rnn.pad_sequence([p.data["action"] for p in other], batch_first=True)})
+    torch.testing.assert_close(again[:, : want["prompt.action"].shape[1]], want["prompt.action"])
 
 
 def test_old_checkpoint_layout_gives_a_clear_error(state_ds, tmp_path):

@@ -33,6 +33,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from lerobot_histat.datasets.episode_progress import progress
+
 logger = logging.getLogger(__name__)
 
 __all__ = ["PromptBank", "PromptBankError", "PromptEpisode", "subsample_indices", "process_rank"]
@@ -213,7 +215,7 @@ class PromptBank:
         rows = self.episode_from[e] - self._index0 + offs
         data = {k: torch.from_numpy(self.arrays[k][rows]) for k in [*self.state_keys, "action"]}
         data.update(self._images(e, rows))
-        ts = torch.from_numpy(offs.astype(np.float32) / max(n - 1, 1))
+        ts = torch.from_numpy(progress(offs, n))
         return PromptEpisode(e, self.episode_task[e], data, ts, n)
 
     def _images(self, episode: int, rows: np.ndarray) -> dict[str, Tensor]:

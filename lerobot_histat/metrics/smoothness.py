@@ -51,6 +51,8 @@ import logging
 import torch
 from torch import Tensor
 
+from lerobot_histat.datasets.episode_progress import progress
+
 logger = logging.getLogger(__name__)
 
 
@@ -178,9 +180,7 @@ def score_tokenizer(tokenizer, data: dict, n: int = 500) -> dict:
     """Both smoothness forms of the embeddings of the first ``n`` actions of ``data``
     (:func:`normalised_dataset_actions`), and how many distinct embeddings there are (a tokenizer that
     maps everything to one code scores 0 in both forms: the count says when that happened)."""
-    import numpy as np
-
-    ts = torch.from_numpy(data["frame_index"] / np.maximum(data["episode_length"] - 1, 1)).float()
+    ts = torch.from_numpy(progress(data["frame_index"], data["episode_length"]))
     z, seg = tokenizer_latents(tokenizer, torch.from_numpy(data["actions"]),
                                torch.from_numpy(data["episode_index"]), n=n, timestamps=ts)
     return {"least_energy": least_energy_smoothness(z, seg), "lipvq": lipvq_smoothness(z, seg),

@@ -60,7 +60,6 @@ import contextlib
 import logging
 from typing import Any
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -69,6 +68,7 @@ from lerobot.policies.act.modeling_act import ACTEncoder, ACTPolicy, create_sinu
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_histat.compat import missing_internal_error
+from lerobot_histat.datasets.episode_progress import EpisodeTable
 from lerobot_histat.policies.act_histat.configuration_act_histat import ACTHistatConfig
 from lerobot_histat.policies.config_utils import check_config_class, check_dataset_features
 from lerobot_histat.policies.model_card import PolicyCardSpec, build_model_card
@@ -135,16 +135,8 @@ class ACTHistatPolicy(ACTPolicy):
         self._latent_fed = False
         self.model.encoder_latent_input_proj.register_forward_pre_hook(self._feed_latent)
 
-        # Episode starts/lengths of the training dataset, for the tokenizer's timestamps (not saved).
-        self.register_buffer("episode_starts", torch.zeros(0, dtype=torch.long), persistent=False)
-        self.register_buffer("episode_lengths", torch.zeros(0, dtype=torch.long), persistent=False)
-        if dataset_meta is not None:
-            eps = dataset_meta.episodes.with_format("numpy")
-            n = int(np.max(eps["episode_index"])) + 1
-            starts, lengths = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
-            starts[eps["episode_index"]] = eps["dataset_from_index"]
-            lengths[eps["episode_index"]] = eps["length"]
-            self.episode_starts, self.episode_lengths = torch.from_numpy(starts), torch.from_numpy(lengths)
+        # The training dataset's episodes, for the tokenizer's timestamps (not saved: loading needs no dataset).
+        self.episodes = EpisodeTable.from_meta(dataset_meta) if dataset_meta is not None else None
         fit_if_needed(self.tokenizer, config, dataset_meta, dataset_stats)
 
     @property
@@ -214,17 +206,11 @@ class ACTHistatPolicy(ACTPolicy):
 
         LeRobot's pre-processor keeps ``index`` and ``episode_index``; the frame index is ``index`` minus
         the episode's first index in the training dataset. ``None`` when that is unknown."""
-        if "episode_index" not in batch or "index" not in batch or self.episode_lengths.numel() == 0:
+        if "episode_index" not in batch or "index" not in batch or self.episodes is None \
+                or not self.episodes.knows(batch["episode_index"]):
             return None
-        ep = batch["episode_index"].long().reshape(-1).cpu()
-        if int(ep.max()) >= self.episode_lengths.numel():
-            return None
-        frame = batch["index"].long().reshape(-1).cpu() - self.episode_starts[ep]
-        length = self.episode_lengths[ep].float()
-        s = self.config.chunk_size
-        f = (frame[:, None] + torch.arange(-s, 0)).clamp(min=0).float()
-        f = torch.minimum(f, (length - 1)[:, None])
-        return (f / (length - 1).clamp(min=1)[:, None]).to(batch[ACTION].device)
+        offsets = torch.arange(-self.config.chunk_size, 0)
+        return self.episodes.window_progress(batch["episode_index"], batch["index"], offsets).to(batch[ACTION].device)
 
     # -- input checks --------------------------------------------------------------------------------
     def _check_observation(self, batch: dict[str, Tensor]) -> None:

@@ -49,6 +49,7 @@ from lerobot.processor import TransitionKey
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 from torch import Tensor
 
+from lerobot_histat.datasets.episode_progress import EpisodeTable
 from lerobot_histat.datasets.prompt_bank import PromptBank, PromptBankError, PromptEpisode
 from lerobot_histat.policies.icrt_histat.configuration_icrt_histat import ACTION, ICRTHistatConfig
 
@@ -57,6 +58,9 @@ logger = logging.getLogger(__name__)
 PROMPT = "prompt."
 PROMPT_INDEX = "prompt_index"
 ACTION_TIMESTAMPS = "action_timestamps"
+# Which inference library the prompt.* tensors of a batch are (changes whenever the library does): the prompt
+# normaliser normalises a library once and reuses the result while this value stays the same.
+PROMPT_LIBRARY_VERSION = "prompt_library_version"
 
 
 class ObservationMismatchError(ValueError):
@@ -87,6 +91,14 @@ def _comp(transition) -> dict[str, Any]:
     return dict(transition.get(TransitionKey.COMPLEMENTARY_DATA) or {})
 
 
+def is_training_sample(transition) -> bool:
+    """Training vs inference, said in one place: a LeRobotDataset training sample (what lerobot-train feeds the
+    pre-processor) carries action WINDOWS ``(B, T, A)``; a rollout observation (lerobot-eval, ``select_action``)
+    carries no action, or the executed actions of a window with no dataset bookkeeping (``episode_index``)."""
+    action = transition.get(TransitionKey.ACTION)
+    return isinstance(action, Tensor) and action.ndim == 3 and "episode_index" in _comp(transition)
+
+
 @ProcessorStepRegistry.register("icrt_histat_observation_check")
 @dataclass
 class ICRTObservationCheckStep(ProcessorStep):
@@ -102,8 +114,7 @@ class ICRTObservationCheckStep(ProcessorStep):
         obs = transition.get(TransitionKey.OBSERVATION) or {}
         if not obs:  # e.g. actions only (normalising a demonstration's actions)
             return transition
-        action = transition.get(TransitionKey.ACTION)
-        training = isinstance(action, Tensor) and action.ndim == 3
+        training = is_training_sample(transition)
         for key, shape in self.features.items():
             if key not in obs:
                 what = "camera" if ".images." in key else "feature"
@@ -176,6 +187,7 @@ class ICRTContextStep(ProcessorStep):
         self._library: dict[str, Tensor] | None = None
         self._library_device: dict[str, Tensor] | None = None
         self._offsets = torch.tensor(self.action_offsets, dtype=torch.long)
+        self._library_version = 0
 
     # -- sources -------------------------------------------------------------------------------------
     def bank(self) -> PromptBank:
@@ -193,8 +205,7 @@ class ICRTContextStep(ProcessorStep):
                 max_prompt_steps=self.max_prompt_steps, subsample=self.subsample,
                 allow_same_episode=self.allow_same_episode, seed=self.seed,
             )
-            self._ep_from = self._episode_table(self._bank.episode_from)
-            self._ep_len = self._episode_table(self._bank.episode_len)
+            self._episodes = EpisodeTable(self._bank.episode_from, self._bank.episode_len)
         return self._bank
 
     def use_dataset(self, repo_id: str, root: str | None) -> None:
@@ -202,19 +213,16 @@ class ICRTContextStep(ProcessorStep):
         new data or to compute a validation loss on held-out demonstrations."""
         self.repo_id, self.root, self._bank = repo_id, None if root is None else str(root), None
 
-    @staticmethod
-    def _episode_table(values: dict[int, int]) -> Tensor:
-        table = torch.full((max(values) + 1,), -1, dtype=torch.long)
-        table[list(values)] = torch.tensor(list(values.values()), dtype=torch.long)
-        return table
-
     def set_library(self, prompts: list[PromptEpisode], tasks: list[str]) -> None:
         """Use these (unnormalised) demonstrations as the inference prompts; ``tasks[i]`` is the task text
         of ``prompts[i]``."""
         self._library, self._library_device = library_tensors(prompts), None
         self.library_tasks = list(tasks)
+        self._library_version += 1
 
     def library(self) -> dict[str, Tensor]:
+        """The inference library; built from the prompt dataset the first time it is needed (the factory asks for
+        it when it builds a training pipeline, so that every saved checkpoint carries it)."""
         if self._library is None:
             bank = self.bank()
             prompts = bank.library(self.library_episodes_per_task)
@@ -224,10 +232,9 @@ class ICRTContextStep(ProcessorStep):
     # -- the step ------------------------------------------------------------------------------------
     def __call__(self, transition):
         comp = _comp(transition)
-        action = transition.get(TransitionKey.ACTION)
         obs = transition.get(TransitionKey.OBSERVATION) or {}
         device = next((v.device for v in obs.values() if isinstance(v, Tensor)), torch.device("cpu"))
-        if isinstance(action, Tensor) and action.ndim == 3 and "episode_index" in comp:
+        if is_training_sample(transition):
             comp.update(self._training_context(comp, device))
         elif self.use_prompt and (self._library is not None or self.repo_id is not None):
             # Without either the policy needs prompts of its own (policy.use_prompts); it says so if it has none.
@@ -242,11 +249,8 @@ class ICRTContextStep(ProcessorStep):
                 raise ValueError(f"an icrt_histat training batch needs {key!r} (LeRobotDataset provides it)")
         bank = self.bank()
         ep = torch.as_tensor(comp["episode_index"]).long().cpu().reshape(-1)
-        frame = torch.as_tensor(comp["index"]).long().cpu().reshape(-1) - self._ep_from[ep]
-        length = self._ep_len[ep]
-        f = (frame[:, None] + self._offsets[None]).clamp(min=0)
-        f = torch.minimum(f, (length - 1)[:, None])
-        out: dict[str, Any] = {ACTION_TIMESTAMPS: (f.float() / (length - 1).clamp(min=1)[:, None].float()).to(device)}
+        progress = self._episodes.window_progress(ep, comp["index"], self._offsets)
+        out: dict[str, Any] = {ACTION_TIMESTAMPS: progress.to(device)}
         if self.use_prompt:
             episodes, index = bank.sample_shared(ep.numpy(), torch.as_tensor(comp["task_index"]).cpu().numpy(),
                                                  self.queries_per_prompt)
@@ -265,12 +269,12 @@ class ICRTContextStep(ProcessorStep):
         if self._library_device is None or next(iter(self._library_device.values())).device != device:
             # Cached per device: the same tensor objects every call, so the prompt normaliser caches too.
             self._library_device = {k: v.to(device) for k, v in lib.items()}
-        return {**self._library_device, f"{PROMPT}task": list(self.library_tasks)}
+        return {**self._library_device, f"{PROMPT}task": list(self.library_tasks),
+                PROMPT_LIBRARY_VERSION: (id(self), self._library_version, str(device))}
 
     # -- (de)serialisation ---------------------------------------------------------------------------
+    # Serialisation reads no dataset: the library is whatever was built (or loaded) before saving.
     def get_config(self) -> dict[str, Any]:
-        if self._library is None and self.use_prompt and self.repo_id is not None:
-            self.library()  # build it now so that the saved config and state agree
         return {
             "repo_id": self.repo_id, "root": self.root, "state_keys": self.state_keys,
             "image_keys": self.image_keys, "action_offsets": list(self.action_offsets),
@@ -281,13 +285,15 @@ class ICRTContextStep(ProcessorStep):
         }
 
     def state_dict(self) -> dict[str, Tensor]:
-        if self._library is None and self.use_prompt and self.repo_id is not None:
-            self.library()
+        if self._library is None and self.use_prompt:
+            logger.warning("saving an icrt_histat pre-processor without a prompt library: the checkpoint will need "
+                           "prompts at evaluation (--policy.prompt_dataset_root=..., or policy.use_prompts(...))")
         return {} if self._library is None else {k: v.contiguous() for k, v in self._library.items()}
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
         if state:
             self._library, self._library_device = {k: v.clone() for k, v in state.items()}, None
+            self._library_version += 1
 
     def transform_features(self, features):
         return features
@@ -297,24 +303,25 @@ class ICRTContextStep(ProcessorStep):
 @dataclass
 class ICRTPromptNormalizerStep(NormalizerProcessorStep):
     """Normalises the ``prompt.*`` features exactly as LeRobot's normaliser does the query (same class, same
-    statistics). The inference library is normalised once and cached (same tensor objects each call)."""
+    statistics). An inference library is normalised once and reused while its ``prompt_library_version`` (set by
+    the context step) stays the same; training prompts are normalised every batch."""
 
     def __post_init__(self):
         super().__post_init__()
-        self._cache: tuple[Tensor, dict[str, Tensor]] | None = None
+        self._cache: tuple[Any, dict[str, Tensor]] | None = None
 
     def __call__(self, transition):
         comp = _comp(transition)
         keys = [k for k in comp if k.startswith(PROMPT) and k[len(PROMPT):] in self.features]
         if not keys:
             return transition
-        first = comp[keys[0]]
-        if self._cache is not None and self._cache[0] is first:
+        version = comp.get(PROMPT_LIBRARY_VERSION)
+        if version is not None and self._cache is not None and self._cache[0] == version:
             comp.update(self._cache[1])
         else:
             done = self.normalize_prompts({k: comp[k] for k in keys})
-            if PROMPT_INDEX not in comp:  # inference library: the same objects come back every call
-                self._cache = (first, done)
+            if version is not None:
+                self._cache = (version, done)
             comp.update(done)
         transition = dict(transition)
         transition[TransitionKey.COMPLEMENTARY_DATA] = comp
@@ -409,6 +416,10 @@ def make_icrt_histat_pre_post_processors(
         queries_per_prompt=config.queries_per_prompt,
         library_episodes_per_task=config.prompt_library_episodes_per_task,
     )
+    if config.use_prompt and config.prompt_dataset_repo_id is not None:
+        # A training pipeline: build the inference library now (it opens the prompt dataset, which training reads
+        # anyway), so that every checkpoint saved from it carries its prompts and saving reads no dataset.
+        context.library()
     prompt_norm = ICRTPromptNormalizerStep(
         features={**config.input_features, **config.output_features}, norm_map=config.normalization_mapping,
         stats=dataset_stats,
