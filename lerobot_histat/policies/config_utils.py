@@ -28,15 +28,17 @@ def check_dataset_features(config, meta) -> None:
     """Refuse a dataset whose features do not match the policy config's (name and shape), before training."""
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
+    from lerobot_histat.policies.observation_checks import ObservationMismatchError
+
     feats = dataset_to_policy_features(meta.features)
     for key, ft in {**config.input_features, **config.output_features}.items():
         if key not in feats:
-            raise ValueError(
+            raise ObservationMismatchError(
                 f"the policy config has feature {key!r} but the dataset {meta.repo_id!r} does not (it has "
                 f"{sorted(feats)}); train with a matching dataset or clear --policy.input_features"
             )
         if tuple(feats[key].shape) != tuple(ft.shape):
-            raise ValueError(
+            raise ObservationMismatchError(
                 f"feature {key!r} has shape {tuple(feats[key].shape)} in dataset {meta.repo_id!r} but "
                 f"{tuple(ft.shape)} in the policy config; they must match (resize the data or retrain)"
             )

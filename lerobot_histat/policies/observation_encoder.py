@@ -20,13 +20,14 @@ import torch
 import torchvision
 from torch import Tensor, nn
 
+from lerobot_histat.policies.observation_checks import ObservationMismatchError, check_observation
+
 logger = logging.getLogger(__name__)
 
 __all__ = ["ObservationEncoder", "ObservationShapeError", "resnet18_trunk"]
 
 
-class ObservationShapeError(ValueError):
-    """An observation tensor does not have the shape the policy was built for."""
+ObservationShapeError = ObservationMismatchError  # the name this module used to raise; kept for imports
 
 
 def _group_norm(channels: int) -> nn.GroupNorm:
@@ -108,31 +109,10 @@ class ObservationEncoder(nn.Module):
         return list(self.state_dims) + list(self.image_shapes)
 
     def check(self, obs: dict[str, Tensor], lead: int) -> tuple[int, ...]:
-        """Validate shapes; returns the leading (batch/time) shape. ``lead`` = number of leading dims."""
-        lead_shape = None
-        for key in self.keys:
-            if key not in obs:
-                raise ObservationShapeError(
-                    f"observation is missing {key!r} (the policy was built with {self.keys}); "
-                    "check the dataset/env features or --policy.input_features"
-                )
-            x = obs[key]
-            want = (self.state_dims[key],) if key in self.state_dims else self.image_shapes[key]
-            got = tuple(x.shape[lead:])
-            if got != tuple(want):
-                what = "image" if key in self.image_shapes else "state"
-                raise ObservationShapeError(
-                    f"{what} {key!r} has per-step shape {got} but the policy expects {tuple(want)}"
-                    + (" (C, H, W); resize the camera to match the training dataset or retrain with this size"
-                       if key in self.image_shapes else "; the dataset and the policy config disagree")
-                )
-            if lead_shape is None:
-                lead_shape = tuple(x.shape[:lead])
-            elif tuple(x.shape[:lead]) != lead_shape:
-                raise ObservationShapeError(
-                    f"{key!r} has leading shape {tuple(x.shape[:lead])}, other keys {lead_shape}"
-                )
-        return lead_shape
+        """Validate shapes (:func:`~lerobot_histat.policies.observation_checks.check_observation`); returns the
+        leading (batch/time) shape. ``lead`` = number of leading dims."""
+        return check_observation({**{k: (d,) for k, d in self.state_dims.items()}, **self.image_shapes}, obs,
+                                 lead=lead)
 
     def forward(self, obs: dict[str, Tensor], lead: int = 2) -> Tensor:
         """``obs[key]`` of shape ``(*lead_dims, *feature_shape)`` -> tokens ``(*lead_dims, d_model)``."""

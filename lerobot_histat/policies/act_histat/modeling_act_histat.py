@@ -63,7 +63,6 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from lerobot.configs.types import FeatureType
 from lerobot.policies.act.modeling_act import ACTEncoder, ACTPolicy, create_sinusoidal_pos_embedding
 from lerobot.utils.constants import ACTION, OBS_STATE
 
@@ -71,6 +70,7 @@ from lerobot_histat.compat import missing_internal_error
 from lerobot_histat.datasets.episode_progress import EpisodeTable
 from lerobot_histat.policies.act_histat.configuration_act_histat import ACTHistatConfig
 from lerobot_histat.policies.config_utils import check_config_class, check_dataset_features
+from lerobot_histat.policies.observation_checks import check_observation
 from lerobot_histat.policies.model_card import PolicyCardSpec, build_model_card
 from lerobot_histat.policies.tokenizer_setup import fit_if_needed, with_tokenizer_group
 from lerobot_histat.tokenizers.base import ActionTokenizer, TokenizerOutput, make_tokenizer
@@ -214,25 +214,7 @@ class ACTHistatPolicy(ACTPolicy):
 
     # -- input checks --------------------------------------------------------------------------------
     def _check_observation(self, batch: dict[str, Tensor]) -> None:
-        for key, ft in self.config.input_features.items():
-            if key not in batch:
-                raise ValueError(
-                    f"the observation has no {key!r}; the policy was trained on "
-                    f"{sorted(self.config.input_features)} (got {sorted(k for k in batch if k.startswith('observation.'))})"
-                )
-            got, want = tuple(batch[key].shape[1:]), tuple(ft.shape)
-            if got == want:
-                continue
-            if ft.type is FeatureType.VISUAL:
-                raise ValueError(
-                    f"camera {key!r} gives images of shape (C, H, W) = {got} but the policy was trained on "
-                    f"{want}; render/resize to {want[1]}x{want[2]} (lerobot-eval: --env.observation_height/width) "
-                    "or retrain on images of this size"
-                )
-            raise ValueError(
-                f"{key!r} has shape {got} per sample but the policy was trained with {want}; the environment "
-                "does not match the training dataset (check --env.obs_type / the robot and task)"
-            )
+        check_observation({k: ft.shape for k, ft in self.config.input_features.items()}, batch, lead=1)
 
     # -- training ------------------------------------------------------------------------------------
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:

@@ -34,7 +34,6 @@ import logging
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 import torch
 from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.processor import (
@@ -52,6 +51,7 @@ from torch import Tensor
 from lerobot_histat.datasets.episode_progress import EpisodeTable
 from lerobot_histat.datasets.prompt_bank import PromptBank, PromptBankError, PromptEpisode
 from lerobot_histat.policies.icrt_histat.configuration_icrt_histat import ACTION, ICRTHistatConfig
+from lerobot_histat.policies.observation_checks import ObservationMismatchError, check_observation  # noqa: F401 (re-exported)
 
 logger = logging.getLogger(__name__)
 
@@ -61,10 +61,6 @@ ACTION_TIMESTAMPS = "action_timestamps"
 # Which inference library the prompt.* tensors of a batch are (changes whenever the library does): the prompt
 # normaliser normalises a library once and reuses the result while this value stays the same.
 PROMPT_LIBRARY_VERSION = "prompt_library_version"
-
-
-class ObservationMismatchError(ValueError):
-    """An observation does not match the features the policy was trained on."""
 
 
 def prompt_keys(config: ICRTHistatConfig) -> tuple[list[str], list[str]]:
@@ -114,34 +110,7 @@ class ICRTObservationCheckStep(ProcessorStep):
         obs = transition.get(TransitionKey.OBSERVATION) or {}
         if not obs:  # e.g. actions only (normalising a demonstration's actions)
             return transition
-        training = is_training_sample(transition)
-        for key, shape in self.features.items():
-            if key not in obs:
-                what = "camera" if ".images." in key else "feature"
-                raise ObservationMismatchError(
-                    f"the observation has no {what} {key!r}, which the policy was trained on (its inputs: "
-                    f"{sorted(self.features)}; got {sorted(obs)}). Evaluate on the env/cameras the checkpoint was "
-                    "trained with (e.g. --env.obs_type / --env.camera_names), or train on data from this env."
-                )
-            got = tuple(torch.as_tensor(obs[key]).shape)
-            want = tuple(shape)
-            if got[len(got) - len(want):] != want or len(got) < len(want):
-                hint = (" (C, H, W): resize the camera (--env.observation_height/--env.observation_width) or retrain"
-                        " at this size" if len(want) == 3 else
-                        ": this env's observation differs from the training data's; evaluate on the env the "
-                        "checkpoint was trained on, or train on data recorded in this env")
-                raise ObservationMismatchError(
-                    f"observation feature {key!r} has per-step shape {got[len(got) - len(want):] if len(got) >= len(want) else got} "
-                    f"but the policy was trained with {want}{hint}"
-                )
-        if not training:
-            unknown = sorted(k for k in obs if k not in self.features and not k.endswith("_is_pad"))
-            if unknown:
-                raise ObservationMismatchError(
-                    f"the observation carries {unknown}, which the policy never saw in training (its inputs: "
-                    f"{sorted(self.features)}). Evaluate on the env the checkpoint was trained on, drop or rename "
-                    "the key (lerobot-eval --rename_map), or train with it."
-                )
+        check_observation(self.features, obs, unknown_keys=not is_training_sample(transition))
         return transition
 
     def get_config(self) -> dict[str, Any]:
