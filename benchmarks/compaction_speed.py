@@ -23,7 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from _machine import cpu_model
+from lerobot_histat.bench.machine import cpu_model
 
 REPO = Path(__file__).resolve().parents[1]
 

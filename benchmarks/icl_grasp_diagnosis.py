@@ -23,8 +23,8 @@ import torch
 
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from icl_table import env_config, load  # noqa: E402  (the same loading and env as the table)
+from lerobot_histat.bench.loading import load_for_eval as load
+from lerobot_histat.metrics.prompt_following import family_env_config as env_config
 
 OFFSETS_AT = 30  # environment_state: 21 cube pose values and 9 zone centre values, then TCP -> cube (3 each)
 

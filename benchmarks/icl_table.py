@@ -29,8 +29,10 @@ import sys
 import time
 from pathlib import Path
 
-from _machine import cpu_model
+from lerobot_histat.bench.machine import cpu_model
 
+from lerobot_histat.bench.loading import load_for_eval as load
+from lerobot_histat.metrics.prompt_following import family_env_config as env_config
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
 from lerobot_histat.metrics.prompt_following import (
     EpisodeOutcome,
@@ -66,29 +68,6 @@ def parse_args(argv):
     p.add_argument("--work_dir", default="outputs/icl/table")
     p.add_argument("--out", default="results/icl/table.json")
     return p.parse_args(argv)
-
-
-def load(path: str):
-    """Policy + its own processors + LeRobot's CPU device override, as lerobot-eval loads them."""
-    from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-
-    import lerobot_histat
-
-    lerobot_histat.register()  # our policy types, as LeRobot's plugin discovery does for lerobot-eval
-    cfg = PreTrainedConfig.from_pretrained(path)
-    cfg.device = "cpu"
-    policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg)
-    policy.eval()
-    pre, post = make_pre_post_processors(cfg, pretrained_path=path,
-                                         preprocessor_overrides={"device_processor": {"device": "cpu"}})
-    return policy, pre, post
-
-
-def env_config(task_in_state: bool = False):
-    from lerobot_histat.envs.maniskill import ManiSkillEnvConfig
-
-    return ManiSkillEnvConfig(task=CUBE_TO_ZONE.train[0].task, obs_type="state", task_in_state=task_in_state)
 
 
 def seeds_for(column: str, row: str, k: int, n: int, a) -> list[int]:

@@ -31,20 +31,14 @@ import sys
 import time
 from pathlib import Path
 
-from _machine import cpu_model
+from lerobot_histat.bench.machine import cpu_model
+from lerobot_histat.bench.stats import wilson
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-
-
-def wilson(successes: int, n: int) -> tuple[float, float]:
-    """95% Wilson score interval (0-1), scipy's, as the experts' evaluation reports it."""
-    from lerobot_histat.experts.evaluate import wilson_interval
-
-    return wilson_interval(successes, n) if n else (0.0, 1.0)
 
 
 def env_args(a) -> list[str]:

@@ -26,7 +26,7 @@ this script
    evaluation, and the training compute (``updt_s + data_s``) each run's own log reports.
 
 It writes ``--results`` (default ``results/policy_compare.json``) and a markdown table next to it
-(``.md``), with the machine (``_machine.py``), load averages and git revision. Finished calibrations,
+(``.md``), with the machine (``lerobot_histat.bench.machine``), load averages and git revision. Finished calibrations,
 trainings and evaluations are kept in ``--work_dir`` and reused when the script is rerun with the same
 commands (``--fresh`` redoes them), so ``--select_episodes`` can be added later without retraining.
 
@@ -69,8 +69,9 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from _machine import cpu_model  # benchmarks/_machine.py (the script's own folder is on sys.path)
-from lerobot_histat.suite.lerobot_cli import run_logged  # noqa: E402  (offline env, log file, error with its tail)
+from lerobot_histat.bench.machine import cpu_model
+from lerobot_histat.bench.stats import wilson
+from lerobot_histat.suite.lerobot_cli import read_eval_info, run_logged  # noqa: E402  (offline env, log file, error with its tail)
 
 logger = logging.getLogger("policy_compare")
 
@@ -157,13 +158,6 @@ class Calibration:
 
 
 # --- arithmetic --------------------------------------------------------------------------------------
-def wilson(successes: int, n: int) -> tuple[float, float]:
-    """95% Wilson score interval (0-1), scipy's, as the experts' evaluation reports it."""
-    from lerobot_histat.experts.evaluate import wilson_interval
-
-    return wilson_interval(successes, n) if n else (0.0, 1.0)
-
-
 def parse_train_log(text: str) -> list[dict]:
     """LeRobot's training log windows, in order: ``{"step", "updt_s", "data_s"}`` (window means)."""
     windows = []
@@ -433,20 +427,6 @@ def _utc() -> str:
     return time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
 
 
-def read_eval(eval_dir: Path) -> tuple[int, int]:
-    """(successes, episodes) from lerobot-eval's eval_info.json."""
-    path = eval_dir / "eval_info.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"lerobot-eval wrote no {path}")
-    info = json.loads(path.read_text())
-    successes = [bool(s) for task in info.get("per_task", []) for s in task["metrics"]["successes"]]
-    if not successes:  # other layouts: only the aggregate
-        overall = info.get("overall", info.get("aggregated", {}))
-        n = int(overall["n_episodes"])
-        return round(overall["pc_success"] * n / 100), n
-    return sum(successes), len(successes)
-
-
 def _load_json(path: Path) -> dict | None:
     try:
         return json.loads(path.read_text()) if path.is_file() else None
@@ -494,7 +474,8 @@ def _evaluate(run: Run, which: str, cmd: list[str], run_dir: Path, args: argpars
     _rm(out)
     logger.info("%s: evaluating (%s)\n  %s", run.name, which, shlex.join(cmd))
     wall = run_logged(cmd, run_dir / f"{which}.log", args.threads)
-    k, n = read_eval(out)
+    info = read_eval_info(out)
+    k, n = info.successes, info.episodes
     # lerobot-eval seeds episode i of the run with --seed + i (batches of envs take consecutive seeds).
     seeds, interval = [start_seed + i for i in range(n)], wilson(k, n)
     if which == "eval":

@@ -37,7 +37,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from _machine import cpu_model  # benchmarks/_machine.py (the script's own folder is on sys.path)
+from lerobot_histat.bench.machine import cpu_model
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
@@ -47,7 +47,6 @@ import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))  # the synthetic dataset writer the tests use
 
 STATE_DIM, ENV_DIM, ACTION_DIM = 8, 10, 7
 TOKENIZERS = ("histat", "lipvq", "vq", "lfq", "fast", "bin", "mlp")
@@ -75,7 +74,7 @@ def summary_ms(times: list[float]) -> dict:
 
 
 def dataset(root: Path, episode_len: int):
-    from synthetic_data import write_synthetic_dataset
+    from lerobot_histat.datasets.synthetic import write_synthetic_dataset
 
     return write_synthetic_dataset(root, f"local/latency_{episode_len}", n_tasks=1, episodes_per_task=2,
                                    episode_len=episode_len, state_dim=STATE_DIM, action_dim=ACTION_DIM, camera=None,

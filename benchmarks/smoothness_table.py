@@ -40,7 +40,7 @@ import sys
 import time
 from pathlib import Path
 
-from _machine import cpu_model  # benchmarks/_machine.py (the script's own folder is on sys.path)
+from lerobot_histat.bench.machine import cpu_model
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")

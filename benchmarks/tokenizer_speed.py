@@ -31,12 +31,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from _machine import cpu_model  # benchmarks/_machine.py (the script's own folder is on sys.path)
+from lerobot_histat.bench.machine import cpu_model
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from synthetic_data import smooth_trajectories  # noqa: E402  (tests/synthetic_data.py)
+from lerobot_histat.datasets.synthetic import smooth_trajectories
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 

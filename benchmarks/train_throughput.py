@@ -39,7 +39,7 @@ import sys
 import time
 from pathlib import Path
 
-from _machine import cpu_model
+from lerobot_histat.bench.machine import cpu_features, cpu_model, native_bf16
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
@@ -104,16 +104,6 @@ def native_dtypes(device: str) -> list:
     return [torch.float32, torch.bfloat16] if device != "cpu" or native_bf16() else [torch.float32]
 
 
-def cpu_features() -> list[str]:
-    """The matmul-relevant instruction-set flags of this CPU (from /proc/cpuinfo)."""
-    try:
-        flags = next((ln.split(":", 1)[1].split() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                      if ln.startswith("flags")), [])
-    except OSError:
-        return []
-    return sorted(f for f in set(flags) if f.startswith(("avx", "amx", "fma")))
-
-
 def matmul_rates(device: str, d_model: int, tokens: int) -> dict:
     out = {}
     for dtype in native_dtypes(device):
@@ -125,12 +115,6 @@ def matmul_rates(device: str, d_model: int, tokens: int) -> dict:
         }
         out[name]["best"] = max(out[name].values())
     return out
-
-
-def native_bf16() -> bool:
-    """Whether this CPU multiplies bf16 in hardware (AMX or AVX512-BF16), as examples/demo.sh checks."""
-    flags = cpu_features()
-    return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
 # -- 2. bare model step -------------------------------------------------------------------------------

@@ -72,7 +72,7 @@ def tiny_config(tok: str = "histat", **overrides):
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    from synthetic_data import write_synthetic_dataset
+    from lerobot_histat.datasets.synthetic import write_synthetic_dataset
 
     root = tmp_path_factory.mktemp("act_histat_data") / "ds"
     return write_synthetic_dataset(root, REPO_ID, **DATASET_KW, seed=0)

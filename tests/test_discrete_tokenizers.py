@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import scipy.fft
 import torch
-from synthetic_data import smooth_trajectories
+from lerobot_histat.datasets.synthetic import smooth_trajectories
 
 from lerobot_histat.tokenizers import TokenizerInputError
 from lerobot_histat.tokenizers.binning import BinningConfig, BinningTokenizer

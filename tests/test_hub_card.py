@@ -75,7 +75,7 @@ def offline_hub(tmp_path, monkeypatch):
 
 @pytest.fixture(scope="module")
 def dataset_root(tmp_path_factory):
-    from synthetic_data import write_synthetic_dataset
+    from lerobot_histat.datasets.synthetic import write_synthetic_dataset
 
     root = tmp_path_factory.mktemp("hub_data") / "ds"
     # State only: the camera path is covered by test_lerobot_train_e2e.py; here it would only add

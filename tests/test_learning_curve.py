@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import learning_curve as lc  # noqa: E402
+from benchmarks import learning_curve as lc
 
 
 def test_eval_cache_is_keyed_by_the_weights(tmp_path, monkeypatch):

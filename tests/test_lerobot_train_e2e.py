@@ -55,7 +55,7 @@ def _params():
 def datasets(tmp_path_factory):
     """(train_root, heldout LeRobotDataset). Same seed and more episodes per task: the first 9 episodes of
     the held-out set equal the training set, the last 3 are new episodes of the same three tasks."""
-    from synthetic_data import write_synthetic_dataset
+    from lerobot_histat.datasets.synthetic import write_synthetic_dataset
 
     base = tmp_path_factory.mktemp("e2e_data")
     write_synthetic_dataset(base / "train", TRAIN_REPO, **DATASET_KW, seed=0)
@@ -222,7 +222,7 @@ def test_dataset_features_that_do_not_match_the_checkpoint(tmp_path, histat_ckpt
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy
 
-    from synthetic_data import write_synthetic_dataset
+    from lerobot_histat.datasets.synthetic import write_synthetic_dataset
 
     write_synthetic_dataset(tmp_path / "ds6", "local/state6", n_tasks=1, episodes_per_task=2, episode_len=5,
                             state_dim=6, action_dim=7, camera=(32, 32))

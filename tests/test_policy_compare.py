@@ -7,13 +7,11 @@ from __future__ import annotations
 import json
 import re
 import shlex
-import sys
 from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import policy_compare as pc  # noqa: E402
+from benchmarks import policy_compare as pc
 
 REPO_ID = "local/pc_test"
 
@@ -278,7 +276,9 @@ def test_main_end_to_end_with_fake_clis(dataset, icrt_args, tmp_path, monkeypatc
         else:
             out.mkdir(parents=True)
             wins = [True] * 3 + [False] * (int(_opt(cmd, "--eval.n_episodes")) - 3)
-            (out / "eval_info.json").write_text(json.dumps({"per_task": [{"metrics": {"successes": wins}}]}))
+            (out / "eval_info.json").write_text(json.dumps({  # LeRobot 0.6's layout
+                    "per_task": [{"metrics": {"successes": wins, "sum_rewards": [float(w) for w in wins]}}],
+                    "overall": {"n_episodes": len(wins), "eval_s": 1.0}}))
         return 1.0
 
     monkeypatch.setattr(pc, "run_logged", fake)

@@ -25,7 +25,7 @@ from lerobot_histat.policies.icrt_histat.processor_icrt_histat import find_promp
 from lerobot_histat.policies.icrt_histat.modeling_icrt_histat import interleave
 from lerobot_histat.policies.observation_encoder import ObservationShapeError
 from lerobot_histat.tokenizers.base import TokenizerConfig
-from synthetic_data import write_synthetic_dataset
+from lerobot_histat.datasets.synthetic import write_synthetic_dataset
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from lerobot_histat.datasets.prompt_bank import PromptBank, PromptBankError, subsample_indices
-from synthetic_data import write_synthetic_dataset
+from lerobot_histat.datasets.synthetic import write_synthetic_dataset
 
 
 @pytest.fixture(scope="module")

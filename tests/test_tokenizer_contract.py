@@ -15,7 +15,7 @@ import draccus
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
-from synthetic_data import smooth_trajectories
+from lerobot_histat.datasets.synthetic import smooth_trajectories
 from torch.utils.flop_counter import FlopCounterMode
 
 import lerobot_histat.tokenizers as T

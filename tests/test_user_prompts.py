@@ -20,7 +20,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot_histat.datasets.prompt_bank import PromptBankError, subsample_indices
 from lerobot_histat.policies.icrt_histat import ICRTHistatConfig, ICRTHistatPolicy, use_prompts
-from synthetic_data import write_synthetic_dataset, write_task_dataset
+from lerobot_histat.datasets.synthetic import write_synthetic_dataset, write_task_dataset
 
 STATE, ENV = "observation.state", "observation.environment_state"
 DIMS = dict(state_dim=16, env_state_dim=48, action_dim=7, camera=None)

@@ -25,7 +25,8 @@ def progress(frame, length):
         return torch.minimum(frame.clamp(min=0), last).float() / last.clamp(min=1).float()
     frame, length = np.asarray(frame), np.asarray(length)
     last = np.maximum(length - 1, 0)
-    return (np.minimum(np.maximum(frame, 0), last) / np.maximum(last, 1)).astype(np.float32)
+    # float32 division, as the torch branch does (a float64 one rounds differently in the last bit)
+    return np.minimum(np.maximum(frame, 0), last).astype(np.float32) / np.maximum(last, 1).astype(np.float32)
 
 
 class EpisodeTable:

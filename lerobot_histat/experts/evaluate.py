@@ -147,7 +147,9 @@ def _machine() -> str:
         gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
     except Exception:  # noqa: BLE001  (informational only)
         gpu = "unknown GPU"
-    return f"{platform.node()} {platform.machine()} {os.cpu_count()} CPU cores, {gpu}"
+    from lerobot_histat.bench.machine import cpu_model
+
+    return f"{cpu_model()} ({platform.machine()}), {os.cpu_count()} CPU cores, {gpu}"
 
 
 def print_table(data: dict) -> None:

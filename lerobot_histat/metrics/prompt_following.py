@@ -60,6 +60,14 @@ def _first_placed(placed: np.ndarray) -> str | None:
     return CUBE_TO_ZONE.variant(CUBE_TO_ZONE.cubes[c], CUBE_TO_ZONE.zones[z]).task
 
 
+def family_env_config(task_in_state: bool = False):
+    """The CubeToZone env config the in-context measurements use (state observations; ``task_in_state``: the
+    oracle's, with the pair's one-hots); pass it with a task to :func:`run_prompted_episodes`."""
+    from lerobot_histat.envs.maniskill import ManiSkillEnvConfig
+
+    return ManiSkillEnvConfig(task=CUBE_TO_ZONE.train[0].task, obs_type="state", task_in_state=task_in_state)
+
+
 def _family_env_config(env_cfg, task: str):
     """The env config for ``task``, running past success (we stop at the first placement ourselves)."""
     return dataclasses.replace(env_cfg, task=task, terminate_on_success=False, features={}, features_map={})

@@ -16,15 +16,13 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 from tqdm import tqdm
 
+from lerobot_histat.bench.machine import machine_line
 from lerobot_histat.suite.plan import plan, table_names
 from lerobot_histat.suite.profiles import PROFILES, get_profile
 from lerobot_histat.suite.report import write_report
@@ -35,21 +33,6 @@ logger = logging.getLogger("lerobot_histat.suite")
 
 def _csv(text: str | None) -> list[str] | None:
     return [t for t in text.split(",") if t] if text else None
-
-
-def machine_line() -> str:
-    cpu = platform.processor() or "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
-    except OSError:
-        pass
-    try:
-        rev = subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True,
-                             cwd=Path(__file__).resolve().parent, check=False).stdout.strip()
-    except OSError:
-        rev = ""
-    return f"{cpu}, {os.cpu_count()} cores; git {rev or 'unknown'}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
 
 
 def main(argv: list[str] | None = None) -> int:

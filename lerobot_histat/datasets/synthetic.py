@@ -12,7 +12,7 @@ object poses in state-only simulated tasks).
 
 Example::
 
-    from synthetic_data import write_synthetic_dataset
+    from lerobot_histat.datasets.synthetic import write_synthetic_dataset
     ds = write_synthetic_dataset("/tmp/syn", "local/syn", n_tasks=3, episodes_per_task=3)
 """
 
