@@ -24,6 +24,8 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import importlib
+import itertools
+import re
 import importlib.metadata
 import warnings
 from collections.abc import Iterator
@@ -170,6 +172,37 @@ def resume_dataset(repo_id: str, root: Path, **resume_kwargs):
     require("lerobot.datasets.dataset_metadata", "load_episodes")
     with _attribute_replaced(metadata_module, "load_episodes", read_episode_metadata):
         return LeRobotDataset.resume(repo_id, root=root, **resume_kwargs)
+
+
+# -- LeRobotDataset v3's file layout ---------------------------------------------------------------------------
+#: kind -> the name of LeRobot's path template (``lerobot.datasets.utils``)
+_LAYOUT = {"data": "DEFAULT_DATA_PATH", "episodes": "DEFAULT_EPISODES_PATH", "video": "DEFAULT_VIDEO_PATH"}
+
+
+def v3_path(kind: str, chunk_index: int, file_index: int, **fields: Any) -> str:
+    """The relative path LeRobot gives a ``kind`` file ("data", "episodes", "video" with ``video_key``)."""
+    return require("lerobot.datasets.utils", _LAYOUT[kind]).format(chunk_index=chunk_index, file_index=file_index,
+                                                                   **fields)
+
+
+def v3_glob(kind: str, **fields: Any) -> str:
+    """A glob (relative to the dataset root) matching every ``kind`` file: the template, indices as ``*``."""
+    template = require("lerobot.datasets.utils", _LAYOUT[kind])
+    return re.sub(r"\{(chunk|file)_index[^}]*\}", "*", template).format(**fields)
+
+
+def v3_dir(kind: str, **fields: Any) -> str:
+    """The folder (relative to the dataset root) that holds every ``kind`` file, e.g. ``meta/episodes``."""
+    parts = v3_glob(kind, **fields).split("/")
+    return "/".join(itertools.takewhile(lambda part: "*" not in part, parts))
+
+
+def v3_indices(path: Path) -> tuple[int, int]:
+    """``(chunk_index, file_index)`` of a file named by the layout (``.../chunk-003/file-012.parquet``)."""
+    m = re.search(r"chunk-(\d+)/file-(\d+)\.\w+$", Path(path).as_posix())
+    if m is None:
+        raise missing_internal_error(f"LeRobot's chunk-NNN/file-NNN naming (got {path})")
+    return int(m.group(1)), int(m.group(2))
 
 
 # -- the video decoder cache -------------------------------------------------------------------------------

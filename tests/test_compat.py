@@ -135,6 +135,30 @@ def test_resume_dataset_without_lerobots_binding_fails_clearly(tmp_path, monkeyp
         compat.resume_dataset("local/compat", root=root)
 
 
+# -- the v3 file layout ------------------------------------------------------------------------------------
+def test_v3_layout_helpers_name_the_files_lerobot_writes(tmp_path):
+    root = _write_dataset(tmp_path / "ds", n_episodes=2)
+    for kind in ("data", "episodes"):
+        files = sorted(root.glob(compat.v3_glob(kind)))
+        assert files, f"no {kind} file matched {compat.v3_glob(kind)}"
+        assert all(f.relative_to(root).as_posix().startswith(compat.v3_dir(kind) + "/") for f in files)
+        for f in files:
+            assert compat.v3_path(kind, *compat.v3_indices(f)) == f.relative_to(root).as_posix()
+    # every parquet file LeRobot wrote is one of the two kinds
+    assert {f for f in root.rglob("*.parquet") if f.name != "tasks.parquet"} == {
+        *root.glob(compat.v3_glob("data")), *root.glob(compat.v3_glob("episodes"))}
+
+
+def test_v3_layout_without_lerobots_templates_fails_clearly(monkeypatch):
+    from lerobot.datasets import utils
+
+    monkeypatch.delattr(utils, "DEFAULT_DATA_PATH")
+    with pytest.raises(compat.LeRobotCompatError, match="lerobot.datasets.utils.DEFAULT_DATA_PATH"):
+        compat.v3_glob("data")
+    with pytest.raises(compat.LeRobotCompatError, match="chunk-NNN/file-NNN"):
+        compat.v3_indices(Path("data/episode_000001.parquet"))
+
+
 # -- video_decoder_cache -----------------------------------------------------------------------------
 def test_video_decoder_cache_is_the_one_lerobot_decodes_through(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

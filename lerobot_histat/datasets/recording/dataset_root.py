@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from lerobot_histat import compat
+
 from lerobot_histat.datasets import features as ft
 
 #: our attempt counters, inside the dataset (see ``seeds.py``)
@@ -65,4 +67,4 @@ def episodes_per_task(root: Path) -> dict[str, int]:
 
 def data_file_count(root: Path) -> int:
     """Number of parquet data files (one per episode while recording, few after compaction)."""
-    return len(list((root / "data").glob("*/*.parquet")))
+    return len(list(root.glob(compat.v3_glob("data"))))

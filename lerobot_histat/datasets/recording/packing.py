@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-EPISODES_DIR = "meta/episodes"  # LeRobot's (lerobot.datasets.utils), kept here to spare its import
+from lerobot_histat import compat
 
 
 def _groups(sizes_mb: list[float], max_mb: float) -> list[list[int]]:
@@ -60,9 +60,9 @@ def _read_episodes(root: Path):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    paths = sorted((root / EPISODES_DIR).glob("chunk-*/file-*.parquet"))
+    paths = sorted(root.glob(compat.v3_glob("episodes")))
     if not paths:
-        raise FileNotFoundError(f"{root} has no episode metadata ({EPISODES_DIR}/chunk-*/file-*.parquet)")
+        raise FileNotFoundError(f"{root} has no episode metadata ({compat.v3_glob('episodes')})")
     # ParquetFile.read: half the time of read_table on many small files (no dataset discovery)
     table = pa.concat_tables([pq.ParquetFile(p).read() for p in paths], promote_options="permissive")
     order = np.argsort(table.column("episode_index").to_numpy(), kind="stable")
@@ -149,7 +149,7 @@ def _pack_videos(root: Path, out: Path, info: dict, episodes, video_key: str):
 
 def _write_episodes(out: Path, episodes, chunks_size: int) -> None:
     import pyarrow.parquet as pq
-    from lerobot.datasets.utils import DEFAULT_DATA_FILE_SIZE_IN_MB, DEFAULT_EPISODES_PATH
+    from lerobot.datasets.utils import DEFAULT_DATA_FILE_SIZE_IN_MB
 
     # aggregate_datasets rotates episode-metadata files at the data files' default size, too
     per_row_mb = episodes.nbytes / max(episodes.num_rows, 1) / 1024**2
@@ -158,7 +158,7 @@ def _write_episodes(out: Path, episodes, chunks_size: int) -> None:
     for (chunk, file), start in zip(_destinations(len(starts), chunks_size), starts, strict=True):
         part = episodes.slice(start, rows)
         part = _point_to(part, "meta/episodes/", np.full((part.num_rows, 2), (chunk, file), dtype=np.int64))
-        dst = out / DEFAULT_EPISODES_PATH.format(chunk_index=chunk, file_index=file)
+        dst = out / compat.v3_path("episodes", chunk, file)
         dst.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(part, dst)
 
@@ -175,9 +175,9 @@ def check_packed(root: Path) -> None:
     if episodes.num_rows != info["total_episodes"]:
         problems.append(f"{episodes.num_rows} episodes in meta/episodes, info.json says {info['total_episodes']}")
     files, first_row = {}, 0
-    for path in sorted((root / "data").glob("chunk-*/file-*.parquet")):
+    for path in sorted(root.glob(compat.v3_glob("data"))):
         t = pq.read_table(path, columns=["index", "episode_index"])
-        key = (int(path.parent.name.removeprefix("chunk-")), int(path.stem.removeprefix("file-")))
+        key = compat.v3_indices(path)
         files[key] = (first_row, t.column("episode_index").to_numpy())
         if not np.array_equal(t.column("index").to_numpy(), np.arange(first_row, first_row + t.num_rows)):
             last = first_row + t.num_rows - 1
@@ -206,7 +206,7 @@ def pack_dataset(root: Path, out: Path) -> None:
     if out.exists():
         raise FileExistsError(f"{out} exists; packing writes a new folder")
     info = json.loads((root / "meta" / "info.json").read_text())
-    skip = {root / "data", root / "videos", root / EPISODES_DIR}
+    skip = {root / compat.v3_dir("data"), root / compat.v3_dir("video", video_key="*"), root / compat.v3_dir("episodes")}
     shutil.copytree(root, out, ignore=lambda d, names: [n for n in names if Path(d) / n in skip])
     episodes = _read_episodes(root)
     episodes = _pack_data(root, out, info, episodes)

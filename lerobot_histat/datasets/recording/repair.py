@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 
+from lerobot_histat import compat
+
 from lerobot_histat.datasets.recording.dataset_root import INTERRUPTED_DIR
 
 logger = logging.getLogger(__name__)
@@ -82,7 +84,7 @@ def recover_interrupted(root: Path) -> list[str]:
                 "(lerobot-edit-dataset can delete broken episodes) before recording into it."
             )
         for _, row in episodes.iterrows():
-            data = root / f"data/chunk-{int(row['data/chunk_index']):03d}/file-{int(row['data/file_index']):03d}.parquet"
+            data = root / compat.v3_path("data", int(row["data/chunk_index"]), int(row["data/file_index"]))
             if not parquet_readable(data):
                 raise RuntimeError(
                     f"{root}: episode {int(row['episode_index'])} points to the unreadable data file {data}. "

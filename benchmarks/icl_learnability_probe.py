@@ -1,0 +1,207 @@
+"""Is CubeToZone learnable from its state at all, when the policy is TOLD the pair? A probe outside ICRT.
+
+Trains two small single-step state policies on the oracle dataset (the pair's one-hots in
+``observation.environment_state``; ``benchmarks/icl_oracle_data.py``) in a plain PyTorch loop, many times more
+samples per second than ``lerobot-train`` gives ICRT on this CPU:
+
+- ``flat``: an MLP over the whole state;
+- ``readout``: the same MLP plus one cross-attention readout over per-object tokens (each cube's pose and
+  gripper offset, each zone's centre and offset; taken from the feature names), which can pick the named
+  object's features by attention instead of gating them through an MLP.
+
+It reports the held-out-episode L1, how often the predicted motion points at the named cube on the approach
+(frames with the gripper open and more than 3 cm from every cube), and closed-loop rollouts on validation
+seeds: whether and where the gripper first closes (nearest cube, distance to the named one) and env success.
+Validation seeds only (``lerobot_histat.seeds``): a tool for choosing what to try, not for reporting.
+
+    python benchmarks/icl_learnability_probe.py --root outputs/icl2/data/train_oracle \\
+        --steps 6000 --per_pair 3 --out results/icl/learnability_probe.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from lerobot_histat.bench.machine import machine_line
+from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
+from lerobot_histat.metrics.prompt_following import family_env_config
+
+CUBES, ZONES = CUBE_TO_ZONE.cubes, CUBE_TO_ZONE.zones
+
+
+def load_frames(root: Path) -> dict:
+    import pandas as pd
+
+    info = json.loads((root / "meta" / "info.json").read_text())
+    names = info["features"]["observation.environment_state"]["names"]
+    if not any(n.startswith("task_cube_") for n in names):
+        raise SystemExit(f"{root} has no task one-hots in observation.environment_state: record the oracle dataset "
+                         "(benchmarks/icl_oracle_data.py or --env.task_in_state=true)")
+    df = pd.concat([pd.read_parquet(f) for f in sorted((root / "data").rglob("*.parquet"))])
+    state = np.stack(df["observation.state"].to_numpy()).astype(np.float32)
+    env = np.stack(df["observation.environment_state"].to_numpy()).astype(np.float32)
+    return {"names": names, "x": np.concatenate([state, env], 1), "env": env, "state_dim": state.shape[1],
+            "action": np.stack(df["action"].to_numpy()).astype(np.float32),
+            "episode": df["episode_index"].to_numpy()}
+
+
+def mlp(*dims: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for a, b in zip(dims[:-1], dims[1:]):
+        layers += [nn.Linear(a, b), nn.GELU()]
+    return nn.Sequential(*layers[:-1])
+
+
+class Flat(nn.Module):
+    def __init__(self, d_in: int, d_out: int):
+        super().__init__()
+        self.net = mlp(d_in, 512, 512, 512, d_out)
+
+    def forward(self, x):
+        return self.net(x)
+
+
+class Readout(nn.Module):
+    """MLP trunk + one attention readout over object tokens (indices into the input vector, zero-padded)."""
+
+    def __init__(self, d_in: int, d_out: int, objects: list[list[int]], d: int = 128, heads: int = 4):
+        super().__init__()
+        width = max(map(len, objects))
+        index = torch.zeros(len(objects), width, dtype=torch.long)
+        mask = torch.zeros(len(objects), width)
+        for k, ii in enumerate(objects):
+            index[k, : len(ii)], mask[k, : len(ii)] = torch.tensor(ii), 1.0
+        self.register_buffer("index", index)
+        self.register_buffer("mask", mask)
+        self.trunk, self.obj = mlp(d_in, 512, 512), mlp(width, 128, d)
+        self.identity = nn.Parameter(0.1 * torch.randn(len(objects), d))
+        self.query = nn.Linear(512, d)
+        self.attn = nn.MultiheadAttention(d, heads, batch_first=True)
+        self.out = mlp(512 + d, 512, d_out)
+
+    def forward(self, x):
+        h = self.trunk(x)
+        tokens = self.obj(x[:, self.index] * self.mask) + self.identity
+        v, _ = self.attn(self.query(h)[:, None], tokens, tokens)
+        return self.out(torch.cat([h, v[:, 0]], -1))
+
+
+def objects_of(names: list[str], offset: int) -> list[list[int]]:
+    """Per cube/zone: the input indices whose feature name mentions it (pose/centre and gripper offset)."""
+    return [[offset + i for i, n in enumerate(names) if f"{o}_" in n and not n.startswith("task_")]
+            for o in [f"{c}_cube" for c in CUBES] + [f"{z}_zone" for z in ZONES]]
+
+
+def train(kind: str, data: dict, steps: int, batch: int, seed: int) -> tuple[nn.Module, dict, list]:
+    torch.manual_seed(seed)
+    x, a, val = data["x"], data["action"], data["episode"] % 10 == 0
+    stats = {"mu": x[~val].mean(0), "sd": x[~val].std(0) + 1e-6, "amu": a[~val].mean(0), "asd": a[~val].std(0) + 1e-6}
+    xn, an = torch.tensor((x - stats["mu"]) / stats["sd"]), torch.tensor((a - stats["amu"]) / stats["asd"])
+    model = Flat(x.shape[1], a.shape[1]) if kind == "flat" else Readout(
+        x.shape[1], a.shape[1], objects_of(data["names"], data["state_dim"]))
+    opt = torch.optim.AdamW(model.parameters(), 1e-3, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    tr, va = np.nonzero(~val)[0], np.nonzero(val)[0]
+    # approach frames of held-out episodes: gripper open, > 3 cm (xy) from every cube, moving
+    names = data["names"]
+    offsets = np.stack([data["env"][:, [names.index(f"tcp_to_{c}_cube_{ax}") for ax in "xy"]] for c in CUBES], 1)
+    target = data["env"][:, [names.index(f"task_cube_{c}") for c in CUBES]].argmax(1)
+    approach = val & (np.linalg.norm(offsets, axis=-1).min(1) > 0.03) & (a[:, -1] > 0) & (np.abs(a[:, :2]).sum(1) > 0.1)
+    ap = np.isin(va, np.nonzero(approach)[0])
+
+    def points_at_target(pred_norm: np.ndarray) -> float:
+        move = pred_norm[ap, :2] * stats["asd"][:2] + stats["amu"][:2]
+        off = offsets[approach]
+        cos = (move[:, None] * off).sum(-1) / (np.linalg.norm(move, axis=-1)[:, None] * np.linalg.norm(off, axis=-1) + 1e-9)
+        return float((cos.argmax(1) == target[approach]).mean())
+
+    curve, t0 = [], time.perf_counter()
+    for step in range(1, steps + 1):
+        b = torch.from_numpy(tr[np.random.randint(len(tr), size=batch)])
+        loss = (model(xn[b]) - an[b]).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % max(steps // 6, 1) == 0 or step == steps:
+            with torch.no_grad():
+                pred = model(xn[va]).numpy()
+            curve.append({"step": step, "seconds": round(time.perf_counter() - t0, 1),
+                          "val_l1": round(float(np.abs(pred - an[va].numpy()).mean()), 4),
+                          "approach_points_at_named_cube": round(points_at_target(pred), 3)})
+            print(kind, curve[-1], flush=True)
+    model.eval()
+    return model, stats, curve
+
+
+def rollouts(model: nn.Module, stats: dict, per_pair: int) -> dict:
+    """Closed loop on validation seeds of the six trained pairs (single-step policy, no history)."""
+    rows = []
+    for k, v in enumerate(CUBE_TO_ZONE.train):
+        cfg = dataclasses.replace(family_env_config(task_in_state=True), task=v.task)
+        env = cfg.make_single_env(render_mode=None)
+        target = CUBES.index(v.cube)
+        for seed in CUBE_TO_ZONE.rollout_seeds("validation", False, k, per_pair):
+            obs, _ = env.reset(seed=seed)
+            row = {"pair": v.task, "seed": seed, "success": False, "closed_at": None}
+            for t in range(cfg.episode_length):
+                x = np.concatenate([obs["agent_pos"], obs["environment_state"]]).astype(np.float32)
+                with torch.no_grad():
+                    act = model(torch.from_numpy((x - stats["mu"]) / stats["sd"])[None])[0].numpy()
+                act = act * stats["asd"] + stats["amu"]
+                if act[-1] < 0 and row["closed_at"] is None:
+                    es = obs["environment_state"]
+                    d = [float(np.linalg.norm(es[30 + 3 * i: 32 + 3 * i])) for i in range(3)]
+                    row.update(closed_at=t, nearest_is_named=int(np.argmin(d)) == target,
+                               xy_to_named_cm=round(100 * d[target], 2))
+                obs, _, term, trunc, info = env.step(np.clip(act, -1, 1))
+                if bool(info.get("is_success", False)):
+                    row["success"] = True
+                    break
+                if term or trunc:
+                    break
+            rows.append(row)
+        env.close()
+    closed = [r for r in rows if r["closed_at"] is not None]
+    return {"episodes": len(rows), "successes": sum(r["success"] for r in rows), "closed": len(closed),
+            "nearest_is_named": sum(r["nearest_is_named"] for r in closed),
+            "median_xy_to_named_cm": float(np.median([r["xy_to_named_cm"] for r in closed])) if closed else None,
+            "within_1cm": sum(r["xy_to_named_cm"] < 1.0 for r in closed), "rows": rows}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--root", type=Path, required=True, help="the oracle CubeToZone LeRobotDataset")
+    p.add_argument("--steps", type=int, default=6000)
+    p.add_argument("--batch_size", type=int, default=256)
+    p.add_argument("--per_pair", type=int, default=3, help="validation rollouts per trained pair")
+    p.add_argument("--models", default="flat,readout")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None)
+    a = p.parse_args(argv)
+    torch.set_num_threads(2)
+    data = load_frames(a.root)
+    result = {"machine": machine_line(), "command": "python " + " ".join(sys.argv), "frames": len(data["x"]),
+              "episodes": int(len(np.unique(data["episode"]))), "models": {}}
+    for kind in a.models.split(","):
+        model, stats, curve = train(kind, data, a.steps, a.batch_size, a.seed)
+        closed_loop = rollouts(model, stats, a.per_pair)
+        result["models"][kind] = {"curve": curve, "samples_seen": a.steps * a.batch_size, "closed_loop": closed_loop}
+        print(kind, {k: v for k, v in closed_loop.items() if k != "rows"}, flush=True)
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
