@@ -59,7 +59,6 @@ import logging
 import math
 import os
 import platform
-import re
 import shlex
 import subprocess
 import sys
@@ -69,6 +68,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from lerobot_histat import compat
 from lerobot_histat.bench.machine import cpu_model
 from lerobot_histat.bench.stats import wilson
 from lerobot_histat.suite.lerobot_cli import read_eval_info, run_logged  # noqa: E402  (offline env, log file, error with its tail)
@@ -104,10 +104,6 @@ RESERVED_EVAL = {
 FILE_SKIP = ("--policy.type", "--policy.device", "--policy.push_to_hub", "--policy.optimizer_lr")
 CALIBRATED = "<calibrated>"  # --steps placeholder in --dry-run before a calibration has run
 
-# lerobot-train's log line: "step:40 smpl:640 ep:3 epch:0.31 loss:0.512 ... updt_s:0.081 data_s:0.002 ..."
-# (each value is the mean over the log window; step is format_big_number'd: 1K, 2M, ...).
-LOG_RE = re.compile(r"step:(\d+(?:\.\d+)?)([KMBTQ]?) smpl:\S+ .*?updt_s:([\d.]+) data_s:([\d.]+)")
-_SCALE = {"": 1, "K": 10**3, "M": 10**6, "B": 10**9, "T": 10**12, "Q": 10**15}
 
 
 @dataclass
@@ -158,15 +154,7 @@ class Calibration:
 
 
 # --- arithmetic --------------------------------------------------------------------------------------
-def parse_train_log(text: str) -> list[dict]:
-    """LeRobot's training log windows, in order: ``{"step", "updt_s", "data_s"}`` (window means)."""
-    windows = []
-    for line in re.split(r"[\r\n]", text):  # tqdm's progress bar shares the log, separated by \r
-        m = LOG_RE.search(line)
-        if m:
-            windows.append({"step": round(float(m.group(1)) * _SCALE[m.group(2)]),
-                            "updt_s": float(m.group(3)), "data_s": float(m.group(4))})
-    return windows
+parse_train_log = compat.train_log_windows  # LeRobot's log text is read in one place (compat)
 
 
 def sec_per_step(windows: list[dict]) -> tuple[float, float, float]:

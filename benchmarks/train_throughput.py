@@ -39,6 +39,7 @@ import sys
 import time
 from pathlib import Path
 
+from lerobot_histat import compat
 from lerobot_histat.bench.machine import cpu_features, cpu_model, native_bf16
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -187,9 +188,6 @@ def bare_step(cfg, policy, pre, ds, batch_size: int, steps: int, device: str, am
 
 
 # -- 3. the lerobot-train loop --------------------------------------------------------------------------
-LOG_RE = re.compile(r"step:(\S+).*?updt_s:([\d.]+) data_s:([\d.]+)(?: smp/s:(\d+))?")
-
-
 def lerobot_train(policy_args: list[str], root: Path, repo_id: str, batch_size: int, steps: int,
                   workers: int, device: str, out: Path, threads: int) -> dict:
     log_freq = max(1, steps // 4)
@@ -203,13 +201,13 @@ def lerobot_train(policy_args: list[str], root: Path, repo_id: str, batch_size: 
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"lerobot-train failed:\n{' '.join(cmd)}\n{proc.stderr[-3000:]}{proc.stdout[-2000:]}")
-    rows = [m.groups() for m in LOG_RE.finditer(proc.stdout + proc.stderr)]
+    rows = compat.train_log_windows(proc.stdout + proc.stderr)
     if not rows:
         raise RuntimeError(f"no training log lines in lerobot-train's output:\n{proc.stdout[-2000:]}")
     # The first window includes start-up (workers spawning, first batches): use the later ones.
     later = rows[1:] if len(rows) > 1 else rows
-    updt = float(np.mean([float(r[1]) for r in later]))
-    data = float(np.mean([float(r[2]) for r in later]))
+    updt = float(np.mean([r["updt_s"] for r in later]))
+    data = float(np.mean([r["data_s"] for r in later]))
     return {"command": " ".join(cmd), "wall_s": wall, "updt_s": updt, "data_s": data,
             "samples_per_s": batch_size / (updt + data), "log_windows": len(rows)}
 

@@ -205,6 +205,37 @@ def v3_indices(path: Path) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
+# -- lerobot-train's log line ------------------------------------------------------------------------------
+# LeRobot writes no per-step timing to a file (only its log: MetricsTracker.__str__), e.g.
+# "step:40 smpl:640 ep:3 epch:0.31 loss:0.512 grdn:1.2 lr:1.0e-04 updt_s:0.081 data_s:0.002 smp/s:198";
+# each value is the mean (updt_s/data_s: max) over the log window; counts are format_big_number'd (1K, 2M).
+_TRAIN_LOG = re.compile(r"step:(\d+(?:\.\d+)?)([KMBTQ]?) smpl:\S+ .*?updt_s:([\d.]+) data_s:([\d.]+)")
+_BIG = {"": 1, "K": 10**3, "M": 10**6, "B": 10**9, "T": 10**12, "Q": 10**15}
+
+
+def train_log_windows(text: str) -> list[dict]:
+    """``lerobot-train``'s log windows in order: ``{"step", "updt_s", "data_s"}`` (tqdm's bar shares the log,
+    separated by carriage returns)."""
+    windows = []
+    for line in re.split(r"[\r\n]", text):
+        m = _TRAIN_LOG.search(line)
+        if m:
+            windows.append({"step": round(float(m.group(1)) * _BIG[m.group(2)]),
+                            "updt_s": float(m.group(3)), "data_s": float(m.group(4))})
+    return windows
+
+
+# -- ACT's latent input ------------------------------------------------------------------------------------
+def act_latent_input_layer(act_model):
+    """The layer through which LeRobot's ``ACT.forward`` feeds its latent (zeros without the cVAE) into the
+    transformer encoder: act_histat hands the tokenizer latent in there (a forward pre-hook; the policy also
+    checks, on every call, that ACT really ran it)."""
+    layer = getattr(act_model, "encoder_latent_input_proj", None)
+    if not isinstance(layer, importlib.import_module("torch.nn").Module):
+        raise missing_internal_error("lerobot.policies.act.modeling_act.ACT.encoder_latent_input_proj (a layer)")
+    return layer
+
+
 # -- the video decoder cache -------------------------------------------------------------------------------
 def video_decoder_cache():
     """LeRobot's process-wide video decoder cache (keyed by video path), which must be cleared when the

@@ -159,6 +159,44 @@ def test_v3_layout_without_lerobots_templates_fails_clearly(monkeypatch):
         compat.v3_indices(Path("data/episode_000001.parquet"))
 
 
+# -- lerobot-train's log line -------------------------------------------------------------------------------
+def test_train_log_windows_reads_the_line_lerobots_metrics_tracker_writes():
+    """Built with LeRobot's own MetricsTracker and meters, as lerobot_train.py builds them: a change of its
+    format fails here, not silently in a benchmark."""
+    from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
+
+    meters = {"loss": AverageMeter("loss", ":.3f"), "grad_norm": AverageMeter("grdn", ":.3f"),
+              "lr": AverageMeter("lr", ":0.1e"), "update_s": AverageMeter("updt_s", ":.3f", reduction="max"),
+              "dataloading_s": AverageMeter("data_s", ":.3f", reduction="max"),
+              "samples_per_s": AverageMeter("smp/s", ":.0f")}
+    tracker = MetricsTracker(16, 50_000, 1_000, meters, initial_step=1_999)
+    tracker.step()
+    tracker.update_s, tracker.dataloading_s, tracker.loss = 0.25, 0.01, 0.5
+    line = str(tracker)
+    assert compat.train_log_windows(f"Training: 10%|#|\r{line}\n") == [{"step": 2000, "updt_s": 0.25, "data_s": 0.01}]
+
+
+# -- ACT's latent input ----------------------------------------------------------------------------------------
+def test_act_latent_input_layer_is_the_one_act_feeds_its_latent_through():
+    import torch
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACT
+
+    cfg = ACTConfig(use_vae=False, dim_model=16, n_heads=2, dim_feedforward=32, n_encoder_layers=1,
+                    n_decoder_layers=1, chunk_size=2, n_action_steps=2)
+    cfg.input_features = {"observation.state": PolicyFeature(FeatureType.STATE, (3,)),
+                          "observation.environment_state": PolicyFeature(FeatureType.ENV, (2,))}
+    cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
+    act = ACT(cfg)
+    seen = []
+    compat.act_latent_input_layer(act).register_forward_pre_hook(lambda m, args: seen.append(args[0].shape))
+    act({"observation.state": torch.zeros(2, 3), "observation.environment_state": torch.zeros(2, 2)})
+    assert seen == [torch.Size([2, cfg.latent_dim])]
+    with pytest.raises(compat.LeRobotCompatError, match="encoder_latent_input_proj"):
+        compat.act_latent_input_layer(torch.nn.Module())
+
+
 # -- video_decoder_cache -----------------------------------------------------------------------------
 def test_video_decoder_cache_is_the_one_lerobot_decodes_through(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

@@ -66,7 +66,7 @@ from torch import Tensor, nn
 from lerobot.policies.act.modeling_act import ACTEncoder, ACTPolicy, create_sinusoidal_pos_embedding
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from lerobot_histat.compat import missing_internal_error
+from lerobot_histat.compat import act_latent_input_layer, missing_internal_error
 from lerobot_histat.datasets.episode_progress import EpisodeTable
 from lerobot_histat.policies.act_histat.configuration_act_histat import ACTHistatConfig
 from lerobot_histat.policies.config_utils import check_config_class, check_dataset_features
@@ -133,7 +133,7 @@ class ACTHistatPolicy(ACTPolicy):
         self.action_encoder = TokenizerLatentEncoder(config)
         self._pending_latent: Tensor | None = None
         self._latent_fed = False
-        self.model.encoder_latent_input_proj.register_forward_pre_hook(self._feed_latent)
+        act_latent_input_layer(self.model).register_forward_pre_hook(self._feed_latent)
 
         # The training dataset's episodes, for the tokenizer's timestamps (not saved: loading needs no dataset).
         self.episodes = EpisodeTable.from_meta(dataset_meta) if dataset_meta is not None else None
