@@ -24,6 +24,30 @@ def invalid_config(policy_type: str, message: str) -> None:
     raise ValueError(message)
 
 
+def check_tokenizer_options(config) -> None:
+    """The tokenizer options both policy configs share: the tokenizer's own optimizer group must be valid, and a
+    tokenizer trained only by the policy loss (MLP) must not have its embeddings detached (they would stay at
+    their initialisation)."""
+    for name in ("tokenizer_lr", "tokenizer_weight_decay"):
+        if getattr(config, name) < 0:
+            invalid_config(config.type, f"--policy.{name} must be >= 0, got {getattr(config, name)}")
+    if config.tokenizer.trained_by_policy and config.detach_action_tokens:
+        logger.info("tokenizer %r is trained by the policy loss only: detach_action_tokens set to False",
+                    config.tokenizer.type)
+        config.detach_action_tokens = False
+
+
+def sync_tokenizer_action_dim(config) -> None:
+    """Give the tokenizer config the action size of the policy's action feature (known once the features are)
+    and re-run the tokenizer config's own checks with it."""
+    action_dim = config.action_feature.shape[0]
+    if config.tokenizer.action_dim != action_dim:
+        config.tokenizer.action_dim = action_dim
+        post = getattr(config.tokenizer, "__post_init__", None)
+        if callable(post):
+            post()
+
+
 def check_dataset_features(config, meta) -> None:
     """Refuse a dataset whose features do not match the policy config's (name and shape), before training."""
     from lerobot.utils.feature_utils import dataset_to_policy_features

@@ -17,20 +17,23 @@ the action encoder. What changes (see ``modeling_act_histat`` for the full "what
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.act.configuration_act import ACTConfig
 
-from lerobot_histat.policies.config_utils import default_tokenizer, invalid_config
+from lerobot_histat.policies.config_utils import (
+    check_tokenizer_options,
+    default_tokenizer,
+    invalid_config,
+    sync_tokenizer_action_dim,
+)
 from lerobot_histat.tokenizers.base import TokenizerConfig
 
 
 def _invalid(message: str) -> None:
     invalid_config("act_histat", message)
 
-logger = logging.getLogger(__name__)
 
 
 @PreTrainedConfig.register_subclass("act_histat")
@@ -71,14 +74,7 @@ class ACTHistatConfig(ACTConfig):
             _invalid(f"--policy.chunk_size={self.chunk_size} is shorter than the {self.tokenizer.min_seq_len} "
                      f"actions the {self.tokenizer.type!r} tokenizer embeds at once; raise --policy.chunk_size or "
                      "lower the tokenizer's chunk length (FAST: --policy.tokenizer.seq_len)")
-        for name in ("tokenizer_lr", "tokenizer_weight_decay"):
-            if getattr(self, name) < 0:
-                _invalid(f"--policy.{name} must be >= 0, got {getattr(self, name)}")
-        if self.tokenizer.trained_by_policy and self.detach_action_tokens:
-            # Detaching would freeze their embeddings at initialisation.
-            logger.info("tokenizer %r is trained by the policy loss: detach_action_tokens set to False",
-                        self.tokenizer.type)
-            self.detach_action_tokens = False
+        check_tokenizer_options(self)
 
     def validate_features(self) -> None:
         super().validate_features()
@@ -90,12 +86,7 @@ class ACTHistatConfig(ACTConfig):
             )
         if self.action_feature is None or len(self.action_feature.shape) != 1:
             raise ValueError(f"act_histat needs a 1-D 'action' output feature; got {self.output_features!r}")
-        action_dim = self.action_feature.shape[0]
-        if self.tokenizer.action_dim != action_dim:
-            self.tokenizer.action_dim = action_dim
-            post = getattr(self.tokenizer, "__post_init__", None)
-            if callable(post):  # re-run the tokenizer config's own checks with the real size
-                post()
+        sync_tokenizer_action_dim(self)
 
     @property
     def action_delta_indices(self) -> list[int]:

@@ -12,7 +12,12 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.configs.types import FeatureType
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
-from lerobot_histat.policies.config_utils import default_tokenizer, invalid_config
+from lerobot_histat.policies.config_utils import (
+    check_tokenizer_options,
+    default_tokenizer,
+    invalid_config,
+    sync_tokenizer_action_dim,
+)
 from lerobot_histat.policies.optim import FusedAdamWConfig
 from lerobot_histat.tokenizers.base import TokenizerConfig
 
@@ -214,11 +219,7 @@ class ICRTHistatConfig(PreTrainedConfig):
                 f"a training sequence has up to 2 * (max_prompt_steps + n_query_steps) = {need} tokens but "
                 f"max_seq_len={self.max_seq_len}; raise --policy.max_seq_len or lower --policy.max_prompt_steps"
             )
-        if self.tokenizer.trained_by_policy and self.detach_action_tokens:
-            # Their embeddings are learned by the policy loss only; detaching would freeze them at init.
-            logger.info("tokenizer %r has no loss that trains its embeddings: detach_action_tokens set to False",
-                        self.tokenizer.type)
-            self.detach_action_tokens = False
+        check_tokenizer_options(self)
 
     # -- LeRobot hooks ------------------------------------------------------------------------------
     def get_optimizer_preset(self) -> FusedAdamWConfig:
@@ -257,13 +258,7 @@ class ICRTHistatConfig(PreTrainedConfig):
                     f"camera {key!r} has shape {tuple(ft.shape)}; expected (C, H, W) with C = 1 (depth), "
                     "3 (RGB) or 4 (RGB-D)"
                 )
-        action_dim = self.action_feature.shape[0]
-        if self.tokenizer.action_dim != action_dim:
-            self.tokenizer.action_dim = action_dim
-            # Re-run the tokenizer config's own checks with the new size.
-            post = getattr(self.tokenizer, "__post_init__", None)
-            if callable(post):
-                post()
+        sync_tokenizer_action_dim(self)
         for ft_type in (FeatureType.STATE, FeatureType.ACTION):
             if ft_type.value not in {str(k.value if hasattr(k, "value") else k) for k in self.normalization_mapping}:
                 logger.warning("normalization_mapping has no entry for %s: it stays unnormalised", ft_type.value)
