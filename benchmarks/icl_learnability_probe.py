@@ -186,9 +186,10 @@ def main(argv=None) -> int:
     p.add_argument("--per_pair", type=int, default=3, help="validation rollouts per trained pair")
     p.add_argument("--models", default="flat,readout")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (1: leaves a core to a job beside it)")
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(argv)
-    torch.set_num_threads(2)
+    torch.set_num_threads(a.threads)
     data = load_frames(a.root)
     result = {"machine": machine_line(), "command": "python " + " ".join(sys.argv), "frames": len(data["x"]),
               "episodes": int(len(np.unique(data["episode"]))), "models": {}}
