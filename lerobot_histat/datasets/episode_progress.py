@@ -20,7 +20,8 @@ def progress(frame, length):
     """``frame / (length - 1)`` with ``frame`` clamped to the episode (``[0, length - 1]``); a one-frame episode
     is at 0. Tensors give float32 tensors, anything else a float32 numpy array."""
     if isinstance(frame, Tensor) or isinstance(length, Tensor):
-        frame, length = torch.as_tensor(frame), torch.as_tensor(length, device=torch.as_tensor(frame).device)
+        frame = torch.as_tensor(frame)
+        length = torch.as_tensor(length, device=frame.device)
         last = (length - 1).clamp(min=0)
         return torch.minimum(frame.clamp(min=0), last).float() / last.clamp(min=1).float()
     frame, length = np.asarray(frame), np.asarray(length)

@@ -206,11 +206,14 @@ class ACTHistatPolicy(ACTPolicy):
 
         LeRobot's pre-processor keeps ``index`` and ``episode_index``; the frame index is ``index`` minus
         the episode's first index in the training dataset. ``None`` when that is unknown."""
-        if "episode_index" not in batch or "index" not in batch or self.episodes is None \
-                or not self.episodes.knows(batch["episode_index"]):
+        if "episode_index" not in batch or "index" not in batch or self.episodes is None:
             return None
         offsets = torch.arange(-self.config.chunk_size, 0)
-        return self.episodes.window_progress(batch["episode_index"], batch["index"], offsets).to(batch[ACTION].device)
+        try:  # window_progress checks the episodes itself: no second lookup on every training step
+            progress = self.episodes.window_progress(batch["episode_index"], batch["index"], offsets)
+        except KeyError:  # a batch from another dataset than the one the policy was built from
+            return None
+        return progress.to(batch[ACTION].device)
 
     # -- input checks --------------------------------------------------------------------------------
     def _check_observation(self, batch: dict[str, Tensor]) -> None:
