@@ -14,6 +14,12 @@ It reports the held-out-episode L1, how often the predicted motion points at the
 seeds: whether and where the gripper first closes (nearest cube, distance to the named one) and env success.
 Validation seeds only (``lerobot_histat.seeds``): a tool for choosing what to try, not for reporting.
 
+Two knobs separate what ICRT's training differs in: ``--history K`` also feeds the last K steps' state changes
+and actions (ICRT reads its past steps; a single frame cannot tell how long the gripper has been closed), and
+``--windows E`` draws each batch as E episodes x ``batch_size / E`` consecutive frames (ICRT's query windows:
+the same frames per batch from fewer scene layouts). Closed-loop rows also say whether the named cube was
+lifted and how far from the named zone it ended.
+
     python benchmarks/icl_learnability_probe.py --root outputs/icl2/data/train_oracle \\
         --steps 6000 --per_pair 3 --out results/icl/learnability_probe.json
 """
@@ -51,7 +57,40 @@ def load_frames(root: Path) -> dict:
     env = np.stack(df["observation.environment_state"].to_numpy()).astype(np.float32)
     return {"names": names, "x": np.concatenate([state, env], 1), "env": env, "state_dim": state.shape[1],
             "action": np.stack(df["action"].to_numpy()).astype(np.float32),
-            "episode": df["episode_index"].to_numpy()}
+            "episode": df["episode_index"].to_numpy(), "frame": df["frame_index"].to_numpy()}
+
+
+def with_history(x: np.ndarray, a: np.ndarray, episode: np.ndarray, frame: np.ndarray, k: int) -> np.ndarray:
+    """Append, for each of the last ``k`` steps, the state change since then and the action taken then
+    (zeros before the episode's start): the phase (how long the gripper has been closed) a single frame hides."""
+    if k == 0:
+        return x
+    parts = [x]
+    for j in range(1, k + 1):
+        prev = np.roll(x, j, 0), np.roll(a, j, 0)
+        valid = (frame >= j)[:, None] & (np.roll(episode, j) == episode)[:, None]
+        parts += [np.where(valid, prev[0] - x, 0.0), np.where(valid, prev[1], 0.0)]
+    return np.concatenate(parts, 1).astype(np.float32)
+
+
+class History:
+    """The rollout-side twin of :func:`with_history`."""
+
+    def __init__(self, k: int, action_dim: int):
+        self.k, self.action_dim, self.xs, self.actions = k, action_dim, [], []
+
+    def features(self, x: np.ndarray) -> np.ndarray:
+        parts = [x]
+        for j in range(1, self.k + 1):
+            if j <= len(self.xs):
+                parts += [self.xs[-j] - x, self.actions[-j]]
+            else:
+                parts += [np.zeros_like(x), np.zeros(self.action_dim)]
+        return np.concatenate(parts).astype(np.float32)
+
+    def push(self, x: np.ndarray, action: np.ndarray) -> None:
+        self.xs.append(x)
+        self.actions.append(action.astype(np.float32))
 
 
 def mlp(*dims: int) -> nn.Sequential:
@@ -101,9 +140,11 @@ def objects_of(names: list[str], offset: int) -> list[list[int]]:
             for o in [f"{c}_cube" for c in CUBES] + [f"{z}_zone" for z in ZONES]]
 
 
-def train(kind: str, data: dict, steps: int, batch: int, seed: int) -> tuple[nn.Module, dict, list]:
+def train(kind: str, data: dict, steps: int, batch: int, seed: int, history: int = 0,
+          windows: int = 0) -> tuple[nn.Module, dict, list]:
     torch.manual_seed(seed)
-    x, a, val = data["x"], data["action"], data["episode"] % 10 == 0
+    a, val = data["action"], data["episode"] % 10 == 0
+    x = with_history(data["x"], a, data["episode"], data["frame"], history)
     stats = {"mu": x[~val].mean(0), "sd": x[~val].std(0) + 1e-6, "amu": a[~val].mean(0), "asd": a[~val].std(0) + 1e-6}
     xn, an = torch.tensor((x - stats["mu"]) / stats["sd"]), torch.tensor((a - stats["amu"]) / stats["asd"])
     model = Flat(x.shape[1], a.shape[1]) if kind == "flat" else Readout(
@@ -125,8 +166,21 @@ def train(kind: str, data: dict, steps: int, batch: int, seed: int) -> tuple[nn.
         return float((cos.argmax(1) == target[approach]).mean())
 
     curve, t0 = [], time.perf_counter()
+    # Windowed batches (``windows`` > 0): ``windows`` episodes per batch, ``batch // windows`` consecutive frames
+    # of each, as ICRT's query windows; the same frames per batch from fewer layouts.
+    starts = {e: np.nonzero(data["episode"] == e)[0] for e in np.unique(data["episode"][~val])}
+    episodes = np.array(sorted(starts))
     for step in range(1, steps + 1):
-        b = torch.from_numpy(tr[np.random.randint(len(tr), size=batch)])
+        if windows:
+            run = batch // windows
+            picked = []
+            for e in episodes[np.random.randint(len(episodes), size=windows)]:
+                frames = starts[e]
+                first = np.random.randint(max(len(frames) - run, 0) + 1)
+                picked.append(frames[first: first + run])
+            b = torch.from_numpy(np.concatenate(picked))
+        else:
+            b = torch.from_numpy(tr[np.random.randint(len(tr), size=batch)])
         loss = (model(xn[b]) - an[b]).abs().mean()
         opt.zero_grad()
         loss.backward()
@@ -143,8 +197,8 @@ def train(kind: str, data: dict, steps: int, batch: int, seed: int) -> tuple[nn.
     return model, stats, curve
 
 
-def rollouts(model: nn.Module, stats: dict, per_pair: int) -> dict:
-    """Closed loop on validation seeds of the six trained pairs (single-step policy, no history)."""
+def rollouts(model: nn.Module, stats: dict, per_pair: int, history: int = 0) -> dict:
+    """Closed loop on validation seeds of the six trained pairs (``history``: as trained)."""
     rows = []
     for k, v in enumerate(CUBE_TO_ZONE.train):
         cfg = dataclasses.replace(family_env_config(task_in_state=True), task=v.task)
@@ -152,12 +206,17 @@ def rollouts(model: nn.Module, stats: dict, per_pair: int) -> dict:
         target = CUBES.index(v.cube)
         for seed in CUBE_TO_ZONE.rollout_seeds("validation", False, k, per_pair):
             obs, _ = env.reset(seed=seed)
-            row = {"pair": v.task, "seed": seed, "success": False, "closed_at": None}
+            row = {"pair": v.task, "seed": seed, "success": False, "closed_at": None, "named_cube_max_z_cm": 0.0}
+            memory = History(history, len(stats["amu"]))
             for t in range(cfg.episode_length):
-                x = np.concatenate([obs["agent_pos"], obs["environment_state"]]).astype(np.float32)
+                raw = np.concatenate([obs["agent_pos"], obs["environment_state"]]).astype(np.float32)
+                x = memory.features(raw)
                 with torch.no_grad():
                     act = model(torch.from_numpy((x - stats["mu"]) / stats["sd"])[None])[0].numpy()
                 act = act * stats["asd"] + stats["amu"]
+                memory.push(raw, np.clip(act, -1, 1))
+                row["named_cube_max_z_cm"] = max(row["named_cube_max_z_cm"],
+                                                 round(100 * float(obs["environment_state"][7 * target + 2]), 2))
                 if act[-1] < 0 and row["closed_at"] is None:
                     es = obs["environment_state"]
                     d = [float(np.linalg.norm(es[30 + 3 * i: 32 + 3 * i])) for i in range(3)]
@@ -169,13 +228,22 @@ def rollouts(model: nn.Module, stats: dict, per_pair: int) -> dict:
                     break
                 if term or trunc:
                     break
+            es = obs["environment_state"]  # where the named cube ended up (why an episode failed)
+            z = CUBE_TO_ZONE.zones.index(v.zone)
+            row.update(steps=t + 1, final_gripper_open=bool(act[-1] > 0),
+                       final_named_cube_z_cm=round(100 * float(es[7 * target + 2]), 2),
+                       final_named_cube_to_zone_cm=round(100 * float(np.linalg.norm(
+                           es[7 * target: 7 * target + 2] - es[21 + 3 * z: 23 + 3 * z])), 2))
             rows.append(row)
         env.close()
     closed = [r for r in rows if r["closed_at"] is not None]
     return {"episodes": len(rows), "successes": sum(r["success"] for r in rows), "closed": len(closed),
             "nearest_is_named": sum(r["nearest_is_named"] for r in closed),
             "median_xy_to_named_cm": float(np.median([r["xy_to_named_cm"] for r in closed])) if closed else None,
-            "within_1cm": sum(r["xy_to_named_cm"] < 1.0 for r in closed), "rows": rows}
+            "within_1cm": sum(r["xy_to_named_cm"] < 1.0 for r in closed),
+            "lifted_named_cube": sum(r["named_cube_max_z_cm"] > 4.0 for r in rows),
+            "named_cube_ends_within_3.5cm_of_zone": sum(r["final_named_cube_to_zone_cm"] < 3.5 for r in rows),
+            "rows": rows}
 
 
 def main(argv=None) -> int:
@@ -186,6 +254,11 @@ def main(argv=None) -> int:
     p.add_argument("--per_pair", type=int, default=3, help="validation rollouts per trained pair")
     p.add_argument("--models", default="flat,readout")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--history", type=int, default=0,
+                   help="also feed the last K steps' state changes and actions (0: a single frame)")
+    p.add_argument("--windows", type=int, default=0,
+                   help="batches of this many episodes, batch_size/windows consecutive frames each (ICRT's "
+                        "query windows); 0: frames drawn independently")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1: leaves a core to a job beside it)")
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(argv)
@@ -194,8 +267,8 @@ def main(argv=None) -> int:
     result = {"machine": machine_line(), "command": "python " + " ".join(sys.argv), "frames": len(data["x"]),
               "episodes": int(len(np.unique(data["episode"]))), "models": {}}
     for kind in a.models.split(","):
-        model, stats, curve = train(kind, data, a.steps, a.batch_size, a.seed)
-        closed_loop = rollouts(model, stats, a.per_pair)
+        model, stats, curve = train(kind, data, a.steps, a.batch_size, a.seed, a.history, a.windows)
+        closed_loop = rollouts(model, stats, a.per_pair, a.history)
         result["models"][kind] = {"curve": curve, "samples_seen": a.steps * a.batch_size, "closed_loop": closed_loop}
         print(kind, {k: v for k, v in closed_loop.items() if k != "rows"}, flush=True)
     if a.out:

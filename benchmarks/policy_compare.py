@@ -56,22 +56,21 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import os
-import platform
 import shlex
-import subprocess
 import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
-from lerobot_histat import compat
-from lerobot_histat.bench.machine import cpu_model
-from lerobot_histat.bench.stats import wilson
-from lerobot_histat.suite.lerobot_cli import read_eval_info, run_logged  # noqa: E402  (offline env, log file, error with its tail)
+from lerobot_histat.bench.compare_report import choose, label, markdown  # noqa: F401  (label: used by tests)
+from lerobot_histat.bench.compare_runs import (  # noqa: F401  (re-exported: the tests reach them through here)
+    Calibration, Run, budget_steps, cached_calibration, calibrate, execute, parse_train_log, sec_per_step, utc_now,
+)
+from lerobot_histat.bench.machine import machine_info
+from lerobot_histat.bench.stats import wilson  # noqa: F401
 
 logger = logging.getLogger("policy_compare")
 
@@ -103,77 +102,6 @@ RESERVED_EVAL = {
 # The icrt args file's options that the script owns (every run sets them itself).
 FILE_SKIP = ("--policy.type", "--policy.device", "--policy.push_to_hub", "--policy.optimizer_lr")
 CALIBRATED = "<calibrated>"  # --steps placeholder in --dry-run before a calibration has run
-
-
-
-@dataclass
-class Run:
-    policy: str
-    lr: float
-    steps: int | str
-    train_cmd: list[str]
-    eval_cmd: list[str]
-    select_cmd: list[str] | None = None
-    train_s: float | None = None
-    trained_utc: str | None = None
-    train_sec_per_step: float | None = None  # updt_s + data_s of the run's own log (warm-up window skipped)
-    train_compute_s: float | None = None  # train_sec_per_step * steps: what the wall-clock budget equalises
-    load_at_train_start: float | None = None
-    eval_s: float | None = None
-    successes: int | None = None
-    n_episodes: int | None = None
-    seeds: list[int] = field(default_factory=list)
-    wilson_95: tuple[float, float] | None = None
-    select_s: float | None = None
-    select_successes: int | None = None
-    select_n_episodes: int | None = None
-    select_seeds: list[int] = field(default_factory=list)
-    select_wilson_95: tuple[float, float] | None = None
-    error: str | None = None
-
-    @property
-    def name(self) -> str:
-        return f"{self.policy}_lr{self.lr:g}"
-
-
-@dataclass
-class Calibration:
-    policy: str
-    cmd: list[str]
-    calibration_steps: int
-    log_freq: int
-    windows: list[dict] = field(default_factory=list)  # {"step", "updt_s", "data_s"} per log window
-    updt_s: float | None = None
-    data_s: float | None = None
-    sec_per_step: float | None = None
-    wall_s: float | None = None
-    load_before: list[float] = field(default_factory=list)
-    load_after: list[float] = field(default_factory=list)
-    steps: int | None = None  # round(train_minutes * 60 / sec_per_step)
-    train_minutes: float | None = None
-
-
-# --- arithmetic --------------------------------------------------------------------------------------
-parse_train_log = compat.train_log_windows  # LeRobot's log text is read in one place (compat)
-
-
-def sec_per_step(windows: list[dict]) -> tuple[float, float, float]:
-    """(updt_s, data_s, their sum) averaged over the log windows after the first (start-up: workers
-    spawning, first batches, lazy initialisation). Windows are equal-sized (one per ``log_freq`` steps)."""
-    if len(windows) < 2:
-        raise ValueError(f"the training log has {len(windows)} log window(s) with updt_s/data_s; two or more "
-                         "are needed (the first is skipped as warm-up): raise --calibration_steps")
-    later = windows[1:]
-    updt = sum(w["updt_s"] for w in later) / len(later)
-    data = sum(w["data_s"] for w in later) / len(later)
-    return updt, data, updt + data
-
-
-def budget_steps(train_minutes: float, seconds_per_step: float) -> int:
-    """Training steps that fill ``train_minutes`` of training compute at ``seconds_per_step``."""
-    if seconds_per_step <= 0:
-        raise ValueError(f"seconds per step must be > 0, got {seconds_per_step}")
-    return max(1, round(train_minutes * 60 / seconds_per_step))
 
 
 # --- options -----------------------------------------------------------------------------------------
@@ -405,264 +333,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-# --- running -----------------------------------------------------------------------------------------
-def _rm(path: Path) -> None:
-    if path.exists():
-        subprocess.run(["rm", "-rf", str(path)], check=True)
-
-
-def _utc() -> str:
-    return time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
-
-
-def _load_json(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text()) if path.is_file() else None
-    except json.JSONDecodeError:
-        return None
-
-
-def cached_calibration(cal: Calibration, cal_dir: Path, args: argparse.Namespace) -> dict | None:
-    """A finished calibration with the same command (its calibration.json), unless --fresh."""
-    old = None if args.fresh else _load_json(cal_dir / "calibration.json")
-    return old if old and old.get("cmd") == cal.cmd and old.get("sec_per_step") else None
-
-
-def calibrate(cal: Calibration, cal_dir: Path, args: argparse.Namespace, reuse: bool = True) -> Calibration:
-    """Time ``calibration_steps`` of one policy's training, or reuse a calibration with the same command."""
-    old = cached_calibration(cal, cal_dir, args) if reuse else None
-    if old:
-        logger.info("%s: reusing %s (%.3f s/step)", cal_dir.name, cal_dir, old["sec_per_step"])
-        old.pop("steps", None)
-        old.pop("train_minutes", None)
-        return Calibration(**{k: v for k, v in old.items() if k in Calibration.__dataclass_fields__})
-    cal_dir.mkdir(parents=True, exist_ok=True)
-    out = cal_dir / "train"
-    _rm(out)
-    logger.info("%s: %d steps\n  %s", cal_dir.name, cal.calibration_steps, shlex.join(cal.cmd))
-    cal.load_before = list(os.getloadavg())
-    cal.wall_s = run_logged(cal.cmd, cal_dir / "train.log", args.threads)
-    cal.load_after = list(os.getloadavg())
-    _rm(out)  # --save_checkpoint=false leaves only the config and logs; keep nothing but train.log
-    cal.windows = parse_train_log((cal_dir / "train.log").read_text(errors="replace"))
-    try:
-        cal.updt_s, cal.data_s, cal.sec_per_step = sec_per_step(cal.windows)
-    except ValueError as e:
-        raise RuntimeError(f"{cal_dir.name} ({cal_dir / 'train.log'}): {e}") from None
-    (cal_dir / "calibration.json").write_text(json.dumps(asdict(cal), indent=2))
-    logger.info("%s: %.3f s/step (updt_s %.3f + data_s %.3f) over %d windows after warm-up; "
-                "%.0f s wall", cal_dir.name, cal.sec_per_step, cal.updt_s, cal.data_s, len(cal.windows) - 1,
-                cal.wall_s)
-    return cal
-
-
-def _evaluate(run: Run, which: str, cmd: list[str], run_dir: Path, args: argparse.Namespace,
-              start_seed: int) -> None:
-    out = run_dir / which
-    _rm(out)
-    logger.info("%s: evaluating (%s)\n  %s", run.name, which, shlex.join(cmd))
-    wall = run_logged(cmd, run_dir / f"{which}.log", args.threads)
-    info = read_eval_info(out)
-    k, n = info.successes, info.episodes
-    # lerobot-eval seeds episode i of the run with --seed + i (batches of envs take consecutive seeds).
-    seeds, interval = [start_seed + i for i in range(n)], wilson(k, n)
-    if which == "eval":
-        run.eval_s, run.successes, run.n_episodes, run.seeds, run.wilson_95 = wall, k, n, seeds, interval
-    else:
-        run.select_s, run.select_successes, run.select_n_episodes = wall, k, n
-        run.select_seeds, run.select_wilson_95 = seeds, interval
-    logger.info("%s: %s %d/%d successes (%.0f s)", run.name, which, k, n, wall)
-
-
-def execute(run: Run, run_dir: Path, args: argparse.Namespace) -> Run:
-    """Train + evaluate one run; each stage is reused when a finished one with the same command exists."""
-    record = run_dir / "run.json"
-    old = None if args.fresh else _load_json(record)
-    ckpt = run_dir / "train" / "checkpoints" / "last" / "pretrained_model"
-    trained = bool(old and old.get("train_cmd") == run.train_cmd and old.get("trained_utc") and ckpt.is_dir())
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if trained:
-        logger.info("%s: reusing the training in %s", run.name, run_dir / "train")
-        for key in ("train_s", "trained_utc", "train_sec_per_step", "train_compute_s", "load_at_train_start"):
-            setattr(run, key, old.get(key))
-    else:
-        # lerobot-train refuses an existing output_dir without --resume; old evaluations are stale
-        for sub in ("train", "eval", "select"):
-            _rm(run_dir / sub)
-        logger.info("%s: training %s steps\n  %s", run.name, run.steps, shlex.join(run.train_cmd))
-        run.load_at_train_start = os.getloadavg()[0]
-        run.train_s = run_logged(run.train_cmd, run_dir / "train.log", args.threads)
-        run.trained_utc = _utc()
-        windows = parse_train_log((run_dir / "train.log").read_text(errors="replace"))
-        if len(windows) >= 2:  # the run's own compute: checks that the budget came out equal
-            run.train_sec_per_step = sec_per_step(windows)[2]
-            run.train_compute_s = run.train_sec_per_step * int(run.steps)
-        record.write_text(json.dumps(asdict(run), indent=2))  # a failed evaluation keeps the training
-        logger.info("%s: trained in %.0f s", run.name, run.train_s)
-    same_train = trained  # a new training invalidates both evaluations
-
-    if same_train and old.get("eval_cmd") == run.eval_cmd and old.get("successes") is not None:
-        for key in ("eval_s", "successes", "n_episodes", "seeds", "wilson_95"):
-            setattr(run, key, old[key])
-        run.wilson_95 = tuple(run.wilson_95)
-    else:
-        _evaluate(run, "eval", run.eval_cmd, run_dir, args, args.start_seed)
-        record.write_text(json.dumps(asdict(run), indent=2))
-    if run.select_cmd:
-        if same_train and old.get("select_cmd") == run.select_cmd and old.get("select_successes") is not None:
-            for key in ("select_s", "select_successes", "select_n_episodes", "select_seeds",
-                        "select_wilson_95"):
-                setattr(run, key, old[key])
-            run.select_wilson_95 = tuple(run.select_wilson_95)
-        else:
-            _evaluate(run, "select", run.select_cmd, run_dir, args, args.select_start_seed)
-    record.write_text(json.dumps(asdict(run), indent=2))
-    return run
-
-
-def machine() -> dict:
-    try:
-        import torch
-
-        torch_version = torch.__version__
-        gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    except Exception:  # noqa: BLE001
-        torch_version, gpu = None, None
-    try:
-        git = subprocess.run(["git", "-C", str(REPO), "describe", "--always", "--dirty"], capture_output=True,
-                             text=True, timeout=10, check=False).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        git = "unknown"
-    from importlib import metadata
-
-    return {
-        "cpu": cpu_model(platform.processor() or "unknown"), "cores": os.cpu_count(), "gpu": gpu,
-        "load_average_1_5_15min": list(os.getloadavg()), "platform": platform.platform(),
-        "python": platform.python_version(), "torch": torch_version, "lerobot": metadata.version("lerobot"),
-        "git": git,
-    }
-
-
-# --- report ------------------------------------------------------------------------------------------
-LABELS = {"icrt_histat": "icrt_histat (prompted)", "bc_transformer": "BC-Transformer (no prompt)",
-          "act": "act (cVAE)", "act_histat": "act_histat"}
-
-
-def label(policy: str, tokenizer: str) -> str:
-    return LABELS[policy] + (f" + {tokenizer}" if policy != "act" else "")
-
-
-def choose(runs: list[dict], select: bool) -> dict[str, dict]:
-    """Per policy, the run whose lr wins (selection seeds if ``select``, else the main seeds; ties go to
-    the first lr of ``--lrs``)."""
-    key = "select_successes" if select else "successes"
-    best = {}
-    for r in runs:
-        if r.get(key) is None:
-            continue
-        if r["policy"] not in best or r[key] > best[r["policy"]][key]:
-            best[r["policy"]] = r
-    return best
-
-
-def _pct(k: int | None, n: int | None, interval) -> str:
-    if k is None or not n:
-        return "- | - | -"
-    lo, hi = interval
-    return f"{k}/{n} | {100 * k / n:.0f}% | {100 * lo:.0f}-{100 * hi:.0f}%"
-
-
-def markdown(result: dict) -> str:
-    s = result["settings"]
-    m = result["machine"]
-    select = bool(s["select_episodes"])
-    load = ", ".join(f"{x:.1f}" for x in m["load_average_1_5_15min"])
-    last_seed = s["start_seed"] + s["eval_episodes"] - 1
-    if s.get("train_minutes"):
-        budget = (f"the same training budget of {s['train_minutes']:g} min each (updt_s + data_s; steps from "
-                  f"a {s['calibration_steps']}-step calibration per policy)")
-    else:
-        budget = f"{s['steps']} steps each"
-    robot = f", robot {s['env_robot']}" if s.get("env_robot") else ""
-    lines = [
-        "# Policy comparison (`benchmarks/policy_compare.py`)",
-        "",
-        (f"Dataset `{s['repo_id']}` ({s['root']}); {s['env_type']} `{s['env_task']}`{robot} ({s['obs_type']} "
-         f"observations). Training: {budget}, batch {s['batch_size']}, training seed {s['seed']}, "
-         f"learning rates {', '.join(f'{x:g}' for x in s['lrs'])} for every policy, {s['parallel']} "
-         f"job(s) at once with OMP_NUM_THREADS {s['threads'] or 'unset'}. Evaluation: "
-         f"{s['eval_episodes']} episodes on seeds {s['start_seed']}..{last_seed} (the same for every run)."),
-        "",
-        (f"Machine: {m['cpu']}, {m['cores']} cores, GPU {m['gpu'] or 'none'}, device `{s['device']}`; load "
-         f"average {load} at the end; torch {m['torch']}, lerobot {m['lerobot']}, git {m['git']}; finished "
-         f"{result['finished_utc']}."),
-        "",
-        "Per-policy options (before `--common_args` and `--<policy>_args`):",
-        "",
-    ]
-    for policy, opts in s["policy_defaults"].items():
-        lines.append(f"- {label(policy, s['tokenizer'])}: `{' '.join(opts)}`")
-    if s["common_args"]:
-        lines.append(f"- every policy: `{s['common_args']}`")
-    lines.append("")
-
-    best = choose(result["runs"], select)
-    if select:
-        sel_last = s["select_start_seed"] + s["select_episodes"] - 1
-        how = (f"each policy's lr chosen on {s['select_episodes']} other episodes (seeds "
-               f"{s['select_start_seed']}..{sel_last}), its result shown on the evaluation seeds")
-    else:
-        how = ("each policy's best lr on the evaluation seeds themselves: optimistic, for every policy alike "
-               "(`--select_episodes K` chooses on other seeds)")
-    lines += [f"## Result ({how})", "", "| policy | lr | steps | success | rate | 95% Wilson |",
-              "|---|---|---|---|---|---|"]
-    for policy in s["policies"]:
-        r = best.get(policy)
-        if r is None:
-            lines.append(f"| {label(policy, s['tokenizer'])} | - | - | no finished run | - | - |")
-            continue
-        lines.append(f"| {label(policy, s['tokenizer'])} | {r['lr']:g} | {r['steps']} | "
-                     f"{_pct(r['successes'], r['n_episodes'], r['wilson_95'])} |")
-
-    lines += ["", "## Every run", "",
-              "| policy | lr | steps | train compute | success | rate | 95% Wilson | "
-              + ("lr-selection success | " if select else "") + "train wall | eval wall |",
-              "|---|---|---|---|---|---|---|" + ("---|" if select else "") + "---|---|"]
-    for r in result["runs"]:
-        mark = " (chosen)" if len(s["lrs"]) > 1 and best.get(r["policy"], {}).get("name") == r["name"] else ""
-        compute = f"{r['train_compute_s'] / 60:.1f} min" if r.get("train_compute_s") else "-"
-        sel = (f"{r['select_successes']}/{r['select_n_episodes']} | " if r.get("select_successes") is not None
-               else "- | ") if select else ""
-        walls = " | ".join(f"{r[k] / 60:.1f} min" if r.get(k) is not None else "-"
-                           for k in ("train_s", "eval_s"))
-        outcome = ("failed | - | -" if r.get("error")
-                   else _pct(r["successes"], r["n_episodes"], r["wilson_95"]))
-        lines.append(f"| {label(r['policy'], s['tokenizer'])}{mark} | {r['lr']:g} | {r['steps']} | "
-                     f"{compute} | {outcome} | {sel}{walls} |")
-
-    if result.get("calibrations"):
-        lines += ["", "## Calibration (seconds per training step, log windows after the first)", "",
-                  "| policy | s/step | updt_s | data_s | steps for the budget | load before / after |",
-                  "|---|---|---|---|---|---|"]
-        for c in result["calibrations"].values():
-            if c.get("sec_per_step") is None:
-                lines.append(f"| {c['policy']} | failed | - | - | - | - |")
-                continue
-            lines.append(f"| {c['policy']} | {c['sec_per_step']:.3f} | {c['updt_s']:.3f} | "
-                         f"{c['data_s']:.3f} | {c['steps']} | "
-                         f"{c['load_before'][0]:.1f} / {c['load_after'][0]:.1f} |")
-    if result.get("failed"):
-        lines += ["", "## Failed", ""]
-        lines += [f"- `{f['name']}`: {f['error'].splitlines()[0]}" for f in result["failed"]]
-    lines += ["", "## Commands", ""]
-    for c in (result.get("calibrations") or {}).values():
-        lines += [f"- calibration `{c['policy']}`:", "  ```", f"  {shlex.join(c['cmd'])}", "  ```"]
-    for r in result["runs"]:
-        cmds = [r["train_cmd"], r["eval_cmd"]] + ([r["select_cmd"]] if r.get("select_cmd") else [])
-        lines += [f"- `{r['name']}`:", "  ```", *(f"  {shlex.join(c)}" for c in cmds), "  ```"]
-    return "\n".join(lines) + "\n"
-
-
 # --- main --------------------------------------------------------------------------------------------
 def _pool(jobs: list, fn, parallel: int) -> list:
     """``fn(job)`` for every job, ``parallel`` at a time; each result or the exception it raised."""
@@ -788,9 +458,9 @@ def main(argv: list[str] | None = None) -> dict | None:
     settings["icrt_args_file_options"] = [f"{k}={v}" for k, v in args.icrt_file_options]
     result = {
         "settings": settings,
-        "machine": machine(),
+        "machine": machine_info(),
         "load_average_at_start": load_start,
-        "finished_utc": _utc(),
+        "finished_utc": utc_now(),
         "total_wall_s": time.perf_counter() - t0,
         "command": shlex.join([sys.executable, "benchmarks/policy_compare.py",
                                *(sys.argv[1:] if argv is None else argv)]),

@@ -12,6 +12,8 @@ from pathlib import Path
 import pytest
 
 from benchmarks import policy_compare as pc
+from lerobot_histat.bench import compare_runs
+from lerobot_histat.bench.machine import machine_info
 
 REPO_ID = "local/pc_test"
 
@@ -167,7 +169,7 @@ def test_calibration_times_the_log_and_leaves_no_checkpoint(dataset, icrt_args, 
         log.write_text(CANNED_LOG)
         return 21.0
 
-    monkeypatch.setattr(pc, "run_logged", fake_train)
+    monkeypatch.setattr(compare_runs, "run_logged", fake_train)
     cal = pc.calibrate(pc.Calibration("act", cmd, 40, 10), cal_dir, args)
     assert cal.sec_per_step == pytest.approx(0.25) and len(cal.windows) == 4 and cal.wall_s == 21.0
     assert not (cal_dir / "train").exists() and (cal_dir / "train.log").is_file()
@@ -232,7 +234,7 @@ def test_finished_runs_are_reused_and_the_lr_is_chosen_on_the_selection_seeds(da
     def must_not_run(*a, **k):
         raise AssertionError("a finished run was executed again")
 
-    monkeypatch.setattr(pc, "run_logged", must_not_run)
+    monkeypatch.setattr(compare_runs, "run_logged", must_not_run)
     # (main seeds, selection seeds): act's 3e-4 wins on selection but loses on the main seeds.
     outcome = {("act", 1e-4): (3, 0), ("act", 3e-4): (1, 2),
                ("act_histat", 1e-4): (2, 1), ("act_histat", 3e-4): (4, 1)}
@@ -254,7 +256,7 @@ def test_finished_runs_are_reused_and_the_lr_is_chosen_on_the_selection_seeds(da
     assert pc.choose(done, select=False)["act"]["lr"] == 1e-4
     settings = {**vars(args), "root": str(args.root),
                 "policy_defaults": {p: pc.merge(pc.policy_defaults(args, p)) for p in args.policies}}
-    table = pc.markdown({"settings": settings, "machine": pc.machine(), "finished_utc": "now", "runs": done})
+    table = pc.markdown({"settings": settings, "machine": machine_info(), "finished_utc": "now", "runs": done})
     assert "| act (cVAE) | 0.0003 | 5 | 1/4 | 25% | 5-70% |" in table  # chosen lr's MAIN-seed result
     assert "| act_histat + histat | 0.0001 | 5 | 2/4 | 50% |" in table
     assert "chosen on 2 other episodes (seeds 200000..200001)" in table
@@ -281,7 +283,7 @@ def test_main_end_to_end_with_fake_clis(dataset, icrt_args, tmp_path, monkeypatc
                     "overall": {"n_episodes": len(wins), "eval_s": 1.0}}))
         return 1.0
 
-    monkeypatch.setattr(pc, "run_logged", fake)
+    monkeypatch.setattr(compare_runs, "run_logged", fake)
     results = tmp_path / "out" / "cmp.json"
     result = pc.main(["--root", str(dataset), "--repo_id", REPO_ID,
                       "--policies", "icrt_histat,bc_transformer,act", "--train_minutes", "1",

@@ -8,7 +8,7 @@ import subprocess
 import time
 from pathlib import Path
 
-__all__ = ["cpu_features", "cpu_model", "machine_line", "native_bf16"]
+__all__ = ["cpu_features", "cpu_model", "machine_info", "machine_line", "native_bf16"]
 
 
 def _cpuinfo_lines() -> list[str]:
@@ -37,10 +37,33 @@ def native_bf16() -> bool:
 
 def machine_line() -> str:
     """``<cpu>, <n> cores; git <rev>; <UTC time>``: the line a results file starts with."""
-    try:
-        rev = subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True,
-                             cwd=Path(__file__).resolve().parent, check=False).stdout.strip()
-    except OSError:
-        rev = ""
+    rev = _git_revision()
     return (f"{cpu_model('unknown CPU')}, {os.cpu_count()} cores; git {rev or 'unknown'}; "
             f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
+
+
+def _git_revision() -> str:
+    try:
+        return subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parent, timeout=10, check=False).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def machine_info() -> dict:
+    """The machine as a results JSON records it: CPU, cores, GPU, load, platform and package versions."""
+    from importlib import metadata
+
+    try:
+        import torch
+
+        torch_version = torch.__version__
+        gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    except Exception:  # noqa: BLE001 -- a report without torch still says the rest
+        torch_version, gpu = None, None
+    return {
+        "cpu": cpu_model(platform.processor() or "unknown"), "cores": os.cpu_count(), "gpu": gpu,
+        "load_average_1_5_15min": list(os.getloadavg()), "platform": platform.platform(),
+        "python": platform.python_version(), "torch": torch_version, "lerobot": metadata.version("lerobot"),
+        "git": _git_revision() or "unknown",
+    }
