@@ -37,6 +37,8 @@ def main(argv=None) -> int:
     p.add_argument("--column", choices=("trained", "held_out"), default="trained")
     p.add_argument("--per_pair", type=int, default=2)
     p.add_argument("--oracle", action="store_true", help="the checkpoint reads the pair's one-hots (task_in_state)")
+    p.add_argument("--full", action="store_true",
+                   help="run each episode to its end: also whether the named cube was lifted, where it ended, success")
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(argv)
     from lerobot.envs.factory import make_env_pre_post_processors
@@ -57,19 +59,34 @@ def main(argv=None) -> int:
             obs, _ = env.reset(seed=seed)
             policy.reset()
             row = {"pair": v.task, "seed": seed, "closed_at": None}
+            if a.full:
+                row.update(success=False, named_cube_max_z_cm=0.0)
             for t in range(cfg.episode_length):
                 batch = preprocess_observation({key: val[None] for key, val in obs.items()})
                 batch["task"] = [env.task_description]
                 with torch.inference_mode():
                     action = post(policy.select_action(pre(env_pre(batch))))
                 action = env_post({"action": action})["action"][0].numpy()
-                if action[-1] < 0:  # the first close command
+                if action[-1] < 0 and row["closed_at"] is None:  # the first close command
                     es = obs["environment_state"]
                     d = [float(np.linalg.norm(es[OFFSETS_AT + 3 * i: OFFSETS_AT + 3 * i + 2])) for i in range(3)]
                     row.update(closed_at=t, nearest=CUBE_TO_ZONE.cubes[int(np.argmin(d))], target=v.cube,
                                xy_to_target_cm=100 * d[target], xy_to_nearest_cm=100 * min(d))
-                    break
-                obs, *_ = env.step(action)
+                    if not a.full:
+                        break
+                obs, _, term, trunc, info = env.step(action)
+                if a.full:
+                    z_cm = 100 * float(obs["environment_state"][7 * target + 2])  # cube poses come first, 7 each
+                    row["named_cube_max_z_cm"] = round(max(row["named_cube_max_z_cm"], z_cm), 2)
+                    if bool(info.get("is_success", False)):
+                        row["success"] = True
+                        break
+                    if term or trunc:
+                        break
+            if a.full:  # where the named cube ended, from the named zone's centre
+                es, zone = obs["environment_state"], CUBE_TO_ZONE.zones.index(v.zone)
+                row["final_named_cube_to_zone_cm"] = round(100 * float(np.linalg.norm(
+                    es[7 * target: 7 * target + 2] - es[21 + 3 * zone: 23 + 3 * zone])), 2)
             rows.append(row)
             print(row, flush=True)
         env.close()
@@ -79,6 +96,9 @@ def main(argv=None) -> int:
                "median_xy_to_target_cm": float(np.median([r["xy_to_target_cm"] for r in closed])) if closed else None,
                "median_xy_to_nearest_cm": float(np.median([r["xy_to_nearest_cm"] for r in closed])) if closed else None,
                "command": " ".join(sys.argv), "rows": rows}
+    if a.full:
+        summary.update(successes=sum(r["success"] for r in rows),
+                       lifted_named_cube=sum(r["named_cube_max_z_cm"] > 4.0 for r in rows))
     print(json.dumps({k: v for k, v in summary.items() if k != "rows"}))
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)

@@ -159,11 +159,30 @@ def train(kind: str, data: dict, steps: int, batch: int, seed: int, history: int
     approach = val & (np.linalg.norm(offsets, axis=-1).min(1) > 0.03) & (a[:, -1] > 0) & (np.abs(a[:, :2]).sum(1) > 0.1)
     ap = np.isin(va, np.nonzero(approach)[0])
 
+    # carry frames of held-out episodes: the named cube held up (> 4 cm), gripper closed, moving, > 3 cm from
+    # the named zone; the offsets are from the named cube to each zone
+    env, rows = data["env"], np.arange(len(a))
+    cube_xyz = np.stack([env[:, 7 * i: 7 * i + 3] for i in range(len(CUBES))], 1)[rows, target]
+    zone_xy = np.stack([env[:, [names.index(f"{z}_zone_pos_{ax}") for ax in "xy"]] for z in ZONES], 1)
+    to_zones = zone_xy - cube_xyz[:, None, :2]
+    zone_target = env[:, [names.index(f"task_zone_{z}") for z in ZONES]].argmax(1)
+    carry = (val & (cube_xyz[:, 2] > 0.04) & (a[:, -1] < 0) & (np.abs(a[:, :2]).sum(1) > 0.1)
+             & (np.linalg.norm(to_zones[rows, zone_target], axis=-1) > 0.03))
+    ca = np.isin(va, np.nonzero(carry)[0])
+
+    def points_at(move: np.ndarray, off: np.ndarray, want: np.ndarray) -> float:
+        cos = (move[:, None] * off).sum(-1) / (np.linalg.norm(move, axis=-1)[:, None] * np.linalg.norm(off, axis=-1) + 1e-9)
+        return float((cos.argmax(1) == want).mean()) if len(want) else float("nan")
+
     def points_at_target(pred_norm: np.ndarray) -> float:
         move = pred_norm[ap, :2] * stats["asd"][:2] + stats["amu"][:2]
-        off = offsets[approach]
-        cos = (move[:, None] * off).sum(-1) / (np.linalg.norm(move, axis=-1)[:, None] * np.linalg.norm(off, axis=-1) + 1e-9)
-        return float((cos.argmax(1) == target[approach]).mean())
+        return points_at(move, offsets[approach], target[approach])
+
+    def carries_to_zone(pred_norm: np.ndarray) -> float:
+        move = pred_norm[ca, :2] * stats["asd"][:2] + stats["amu"][:2]
+        return points_at(move, to_zones[carry], zone_target[carry])
+
+    expert_carry = points_at(a[carry][:, :2], to_zones[carry], zone_target[carry])  # the demonstrations' own score
 
     curve, t0 = [], time.perf_counter()
     # Windowed batches (``windows`` > 0): ``windows`` episodes per batch, ``batch // windows`` consecutive frames
@@ -191,7 +210,9 @@ def train(kind: str, data: dict, steps: int, batch: int, seed: int, history: int
                 pred = model(xn[va]).numpy()
             curve.append({"step": step, "seconds": round(time.perf_counter() - t0, 1),
                           "val_l1": round(float(np.abs(pred - an[va].numpy()).mean()), 4),
-                          "approach_points_at_named_cube": round(points_at_target(pred), 3)})
+                          "approach_points_at_named_cube": round(points_at_target(pred), 3),
+                          "carry_points_at_named_zone": round(carries_to_zone(pred), 3),
+                          "expert_carry_points_at_named_zone": round(expert_carry, 3)})
             print(kind, curve[-1], flush=True)
     model.eval()
     return model, stats, curve
@@ -215,8 +236,15 @@ def rollouts(model: nn.Module, stats: dict, per_pair: int, history: int = 0) -> 
                     act = model(torch.from_numpy((x - stats["mu"]) / stats["sd"])[None])[0].numpy()
                 act = act * stats["asd"] + stats["amu"]
                 memory.push(raw, np.clip(act, -1, 1))
-                row["named_cube_max_z_cm"] = max(row["named_cube_max_z_cm"],
-                                                 round(100 * float(obs["environment_state"][7 * target + 2]), 2))
+                z_cm = round(100 * float(obs["environment_state"][7 * target + 2]), 2)
+                if row["named_cube_max_z_cm"] > 4.0 and z_cm < 3.0 and "came_down_at" not in row:
+                    # the lifted cube is back on the table: released by the policy (an open command in the last
+                    # 3 steps) or slipped; and how far from the named zone
+                    es, zi = obs["environment_state"], CUBE_TO_ZONE.zones.index(v.zone)
+                    row.update(came_down_at=t, released=bool(any(m[-1] > 0 for m in memory.actions[-3:])),
+                               came_down_to_zone_cm=round(100 * float(np.linalg.norm(
+                                   es[7 * target: 7 * target + 2] - es[21 + 3 * zi: 23 + 3 * zi])), 2))
+                row["named_cube_max_z_cm"] = max(row["named_cube_max_z_cm"], z_cm)
                 if act[-1] < 0 and row["closed_at"] is None:
                     es = obs["environment_state"]
                     d = [float(np.linalg.norm(es[30 + 3 * i: 32 + 3 * i])) for i in range(3)]

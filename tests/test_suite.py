@@ -67,6 +67,19 @@ def test_tiny_profile_records_trains_evaluates_resumes_and_writes_tables(tmp_pat
     assert Path(histat["checkpoint"], "model.safetensors").is_file()
     recorded = json.loads((tmp_path / "work/data/PickCube/train/.suite_recorded.json").read_text())
     assert recorded["episodes_per_task"] == 2
+    # Convergence: a checkpoint every val_every (2) of the 4 steps, scored on the validation demonstrations,
+    # then only the last one kept; scoring it again gives the curve's last value (same frames and prompts).
+    val = json.loads((tmp_path / "work/data/PickCube/validation/.suite_recorded.json").read_text())
+    assert val["episodes_per_task"] == 2 and "--seed=100000" in val["command"]
+    curve = histat["validation_curve"]
+    assert [c["step"] for c in curve] == [2, 4] and all(0 < c["l1"] < 10 and c["frames"] > 0 for c in curve)
+    kept = sorted(d.name for d in Path(histat["checkpoint"]).parents[1].iterdir())
+    assert kept == ["000004", "last"]
+    from lerobot_histat.metrics.validation_loss import validation_l1
+
+    again = validation_l1(histat["checkpoint"], tmp_path / "work/data/PickCube/validation",
+                          "local/suite_PickCube_validation", batches=1, batch_size=2)
+    assert again["l1"] == pytest.approx(curve[-1]["l1"], rel=1e-5) and again["frames"] == curve[-1]["frames"]
 
     # An interrupted run (its work folder without a result) restarts from nothing; the finished one is kept.
     act_work = [r for r in plan(get_profile("tiny"), ["main"], ["PickCube"]) if r.config.policy_type == "act"][0]
@@ -88,7 +101,22 @@ def test_tiny_profile_records_trains_evaluates_resumes_and_writes_tables(tmp_pat
     assert "not run" not in hist_row  # its smoothness was computed from the trained checkpoint
     assert (tmp_path / "results" / "success.png").stat().st_size > 1000
     rows = json.loads((tmp_path / "results" / "tables.json").read_text())
-    assert any(r.get("table") == "runtime" and r["tokenizer"] == "histat" for r in rows)
+    runtime = next(r for r in rows if r.get("table") == "runtime" and r["tokenizer"] == "histat")
+    assert [s for s, _ in runtime["validation_curve"]] == [2, 4] and runtime["steps_to_fixed_l1"] is None
+    assert "not measured: the other tokenizer has none" in md  # LipVQ-VAE was not run here
+
+
+def test_steps_to_a_fixed_validation_loss_uses_the_loss_both_tokenizers_reach():
+    from lerobot_histat.suite.report import mean_curve, steps_to
+
+    histat = [{"validation_curve": [{"step": 250, "l1": 0.36}, {"step": 500, "l1": 0.30}]},
+              {"validation_curve": [{"step": 250, "l1": 0.34}, {"step": 500, "l1": 0.28}]}]
+    lipvq = [{"validation_curve": [{"step": 250, "l1": 0.50}, {"step": 500, "l1": 0.35}]}, {}]
+    h, lv = mean_curve(histat), mean_curve(lipvq)
+    assert h == [(250, pytest.approx(0.35)), (500, pytest.approx(0.29))] and lv == [(250, 0.5), (500, 0.35)]
+    threshold = max(h[-1][1], lv[-1][1])
+    assert threshold == 0.35 and steps_to(h, threshold) == 250 and steps_to(lv, threshold) == 500
+    assert mean_curve([{}]) == [] and steps_to(h, 0.1) is None
 
 
 def test_seed_ranges_are_disjoint_and_refuse_to_spill():

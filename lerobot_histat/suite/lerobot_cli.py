@@ -83,3 +83,12 @@ def last_checkpoint(train_dir: Path) -> Path | None:
     """``<train_dir>/checkpoints/last/pretrained_model`` when lerobot-train finished writing it."""
     model = Path(train_dir) / "checkpoints" / "last" / "pretrained_model"
     return model if (model / "model.safetensors").is_file() and (model / "config.json").is_file() else None
+
+
+def step_checkpoints(train_dir: Path) -> list[tuple[int, Path]]:
+    """``(step, pretrained_model folder)`` of every step checkpoint lerobot-train wrote (``checkpoints/<step>``,
+    LeRobot's zero-padded step folders), in step order; ``last`` is a link to one of them and not listed."""
+    root = Path(train_dir) / "checkpoints"
+    found = [(int(d.name), d / "pretrained_model") for d in root.iterdir() if d.name.isdigit()] if root.is_dir() else []
+    return sorted(c for c in found if (c[1] / "model.safetensors").is_file())
+

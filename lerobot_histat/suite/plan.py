@@ -88,6 +88,8 @@ TABLES: dict[str, tuple[str, tuple[Config, ...], tuple[str, ...]]] = {
         *(icrt("histat", *_non_default(lambda_temp=lt), name=f"HiST-AT lambda_temp={lt}")
           for lt in (0.002, 0.02, 0.2, 2.0))), ("PickCube",)),
 }
+#: the tokenizers whose runs the runtime table (Table X) compares, convergence included
+CONVERGENCE_TOKENIZERS = ("histat", "lipvq")
 #: tables computed from other tables' runs (no runs of their own)
 DERIVED_TABLES = {"smoothness": "main", "runtime": "main"}
 
@@ -104,6 +106,13 @@ class Run:
         defaults = ("--policy.tokenizer.type=histat",) if self.config.policy_type == "icrt_histat" else ()
         own = self.config.args or defaults
         return (f"--policy.type={self.config.policy_type}", *own, *self.profile.args_for(self.config.policy_type))
+
+    @property
+    def measures_convergence(self) -> bool:
+        """The runtime table's runs (ICRT + HiST-AT and ICRT + LipVQ-VAE at their defaults) when the profile
+        measures convergence: they keep a checkpoint every ``val_every`` steps to score on validation data."""
+        return (bool(self.profile.val_every and self.profile.val_demos) and self.config.policy_type == "icrt_histat"
+                and self.config.args in {(f"--policy.tokenizer.type={t}",) for t in CONVERGENCE_TOKENIZERS})
 
     @property
     def run_id(self) -> str:

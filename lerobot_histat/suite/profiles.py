@@ -29,6 +29,14 @@ class Profile:
     act_args: tuple[str, ...] = ()
     #: recorder worker processes (0 = every core)
     record_workers: int = 0
+    #: convergence (Table X): demonstrations recorded on validation seeds per task (per training pair), and a
+    #: checkpoint every ``val_every`` steps of the runs the runtime table compares, each scored on them
+    #: (:func:`lerobot_histat.metrics.validation_loss.validation_l1`; prompts come from the other validation
+    #: demonstrations of the task, so at least 2 per task); 0 = not measured
+    val_demos: int = 0
+    val_every: int = 0
+    #: batches of ``batch_size`` frames each checkpoint is scored on
+    val_batches: int = 8
 
     def args_for(self, policy_type: str) -> tuple[str, ...]:
         extra = (self.policy_args or {}).get(policy_type, ())
@@ -45,16 +53,19 @@ PROFILES: dict[str, Profile] = {
     "tiny": Profile(name="tiny", demos=2, steps=4, batch_size=2, eval_episodes=1, eval_batch_size=1,
                     train_seeds=(1,), num_workers=0, prompt_demos=1, record_workers=1,
                     policy_args={"icrt_histat": _TINY_ICRT, "act": _TINY_ACT, "act_histat": _TINY_ACT},
-                    act_args=("--policy.chunk_size=8", "--policy.n_action_steps=8")),
+                    act_args=("--policy.chunk_size=8", "--policy.n_action_steps=8"),
+                    val_demos=2, val_every=2, val_batches=1),
     # 200 demonstrations and 1500 steps: PickCube's best configuration sits well below 100% there
     # (the demo's 800 demonstrations and 2500 steps reach 92%), so differences can show.
     "cpu": Profile(name="cpu", demos=200, steps=1500, batch_size=16, eval_episodes=50, eval_batch_size=10,
                    train_seeds=(1, 2, 3), act_args=("--policy.chunk_size=30", "--policy.n_action_steps=1",
-                                                    "--policy.temporal_ensemble_coeff=0.01")),
+                                                    "--policy.temporal_ensemble_coeff=0.01"),
+                   val_demos=20, val_every=250),
     "gpu": Profile(name="gpu", demos=1000, steps=30_000, batch_size=64, eval_episodes=50, eval_batch_size=25,
                    train_seeds=(1, 2, 3), device="cuda", num_workers=8,
                    act_args=("--policy.chunk_size=30", "--policy.n_action_steps=1",
-                             "--policy.temporal_ensemble_coeff=0.01")),
+                             "--policy.temporal_ensemble_coeff=0.01"),
+                   val_demos=50, val_every=2500, val_batches=16),
 }
 
 

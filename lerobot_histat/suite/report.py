@@ -12,7 +12,7 @@ import logging
 from pathlib import Path
 
 from lerobot_histat.experts.evaluate import wilson_interval
-from lerobot_histat.suite.plan import DERIVED_TABLES, TABLES, TASKS, TOKENIZER_LABELS, Run
+from lerobot_histat.suite.plan import CONVERGENCE_TOKENIZERS, DERIVED_TABLES, TABLES, TASKS, TOKENIZER_LABELS, Run
 
 logger = logging.getLogger(__name__)
 # The paper's Table IX (500 action latents on RoboCasa) and Table X (A100, RoboCasa).
@@ -113,26 +113,58 @@ def smoothness_table(all_runs: list[Run], results: dict, data_for) -> tuple[str,
     return "\n".join(lines) + "\n", rows
 
 
+def mean_curve(done: list[dict]) -> list[tuple[int, float]]:
+    """Validation action L1 per step, averaged over the runs that measured it, at the steps all of them have."""
+    curves = [{c["step"]: c["l1"] for c in d["validation_curve"]} for d in done if d.get("validation_curve")]
+    if not curves:
+        return []
+    steps = sorted(set.intersection(*(set(c) for c in curves)))
+    return [(s, sum(c[s] for c in curves) / len(curves)) for s in steps]
+
+
+def steps_to(curve: list[tuple[int, float]], threshold: float) -> int | None:
+    """The first checkpoint step whose validation L1 is at or below ``threshold``."""
+    return next((s for s, v in curve if v <= threshold + 1e-12), None)
+
+
 def runtime_table(all_runs: list[Run], results: dict) -> tuple[str, list[dict]]:
     lines = ["## Runtime, HiST-AT vs LipVQ-VAE in the same suite (Table X)", "",
              "Training wall time per 1,000 steps (lerobot-train, including its start-up and data loading) and "
-             "lerobot-eval time per task column, mean over finished seeds, same machine and profile. Steps "
-             "to a fixed validation loss: not measured (lerobot-train computes no validation loss).", "",
-             "| tokenizer | task | train s / 1000 steps | eval s per column | seeds | paper (RoboCasa, A100) |",
-             "|---|---|---:|---:|---:|---|"]
+             "lerobot-eval time per task column, mean over finished seeds, same machine and profile. "
+             "Convergence: the action L1 on demonstrations recorded on validation seeds at a checkpoint every "
+             "`val_every` steps (`lerobot_histat.metrics.validation_loss`), averaged over the seeds that "
+             "measured it; the fixed loss is the higher of the two tokenizers' final values on the task (both "
+             "reach it), and each row says at which checkpoint its mean curve first does.", "",
+             "| tokenizer | task | train s / 1000 steps | eval s per column | seeds | final validation L1 | "
+             "steps to the fixed L1 | paper (RoboCasa, A100) |",
+             "|---|---|---:|---:|---:|---:|---|---|"]
     rows = []
-    for tok in ("histat", "lipvq"):
-        for task in TABLES["main"][2]:
-            done = [results[r.run_id] for r in finished_main_runs(all_runs, results, tok, task)]
-            if not done:
-                lines.append(f"| {TOKENIZER_LABELS[tok]} | {task} | not run | not run | 0 | {PAPER_RUNTIME[tok]} |")
+    for task in TABLES["main"][2]:
+        done = {tok: [results[r.run_id] for r in finished_main_runs(all_runs, results, tok, task)]
+                for tok in CONVERGENCE_TOKENIZERS}
+        curves = {tok: mean_curve(d) for tok, d in done.items()}
+        threshold = max(c[-1][1] for c in curves.values()) if all(curves.values()) else None
+        for tok in CONVERGENCE_TOKENIZERS:
+            if not done[tok]:
+                lines.append(f"| {TOKENIZER_LABELS[tok]} | {task} | not run | not run | 0 | - | - | "
+                             f"{PAPER_RUNTIME[tok]} |")
                 continue
-            train = sum(d["train_s_per_1000_steps"] for d in done) / len(done)
-            ev = sum(sum(c["eval_s"] for c in d["columns"].values()) / len(d["columns"]) for d in done) / len(done)
-            lines.append(f"| {TOKENIZER_LABELS[tok]} | {task} | {train:.0f} | {ev:.0f} | {len(done)} | "
-                         f"{PAPER_RUNTIME[tok]} |")
+            d = done[tok]
+            train = sum(r["train_s_per_1000_steps"] for r in d) / len(d)
+            ev = sum(sum(c["eval_s"] for c in r["columns"].values()) / len(r["columns"]) for r in d) / len(d)
+            curve = curves[tok]
+            final = f"{curve[-1][1]:.4f} ({sum(bool(r.get('validation_curve')) for r in d)} seeds)" if curve else "-"
+            if threshold is None:
+                reach, steps = ("not measured: " + ("no validation curve" if not curve else
+                                                     "the other tokenizer has none")), None
+            else:
+                steps = steps_to(curve, threshold)
+                reach = f"{steps} (L1 <= {threshold:.4f})"
+            lines.append(f"| {TOKENIZER_LABELS[tok]} | {task} | {train:.0f} | {ev:.0f} | {len(d)} | {final} | "
+                         f"{reach} | {PAPER_RUNTIME[tok]} |")
             rows.append({"table": "runtime", "tokenizer": tok, "task": task, "train_s_per_1000_steps": train,
-                         "eval_s_per_column": ev, "seeds": len(done)})
+                         "eval_s_per_column": ev, "seeds": len(d), "validation_curve": curve,
+                         "fixed_validation_l1": threshold, "steps_to_fixed_l1": steps})
     return "\n".join(lines) + "\n", rows
 
 

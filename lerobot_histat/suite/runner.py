@@ -19,7 +19,7 @@ from pathlib import Path
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
 from lerobot_histat.experts.evaluate import wilson_interval
 from lerobot_histat.seeds import first_seed
-from lerobot_histat.suite.lerobot_cli import cli, last_checkpoint, read_eval_info, run_logged
+from lerobot_histat.suite.lerobot_cli import cli, last_checkpoint, read_eval_info, run_logged, step_checkpoints
 from lerobot_histat.suite.plan import TASKS, Run
 
 logger = logging.getLogger(__name__)
@@ -50,6 +50,10 @@ class Suite:
             out["prompt_root"], out["prompt_repo_id"] = root / "prompts", f"local/suite_{task}_prompts"
             jobs.append(("prompts", out["prompt_root"], out["prompt_repo_id"], profile.prompt_demos,
                          first_seed("prompts"), list(CUBE_TO_ZONE.variants)))
+        if profile.val_demos:  # demonstrations on validation seeds: the convergence curves are scored on them
+            out["val_root"], out["val_repo_id"] = root / "validation", f"local/suite_{task}_validation"
+            jobs.append(("validation", out["val_root"], out["val_repo_id"], profile.val_demos,
+                         first_seed("validation"), jobs[0][5]))
         for what, dst, repo, n, seed, tasks in jobs:
             marker = dst / ".suite_recorded.json"
             if marker.is_file():
@@ -82,7 +86,8 @@ class Suite:
         train_cmd = [cli("lerobot-train"), *run.train_args(), f"--dataset.repo_id={data['repo_id']}",
                      f"--dataset.root={data['root']}", f"--policy.device={p.device}", "--policy.push_to_hub=false",
                      "--wandb.enable=false", f"--batch_size={p.batch_size}", f"--steps={p.steps}",
-                     f"--save_freq={p.steps}", f"--log_freq={max(1, min(100, p.steps))}",
+                     f"--save_freq={p.val_every if run.measures_convergence else p.steps}",
+                     f"--log_freq={max(1, min(100, p.steps))}",
                      f"--num_workers={p.num_workers}", f"--output_dir={work / 'train'}", f"--seed={run.train_seed}",
                      f"--job_name=suite_{run.run_id}"]
         logger.info("%s: lerobot-train, %d steps", run.run_id, p.steps)
@@ -90,16 +95,33 @@ class Suite:
         ckpt = last_checkpoint(work / "train")
         if ckpt is None:
             raise RuntimeError(f"lerobot-train finished without {work / 'train/checkpoints/last/pretrained_model'}")
+        curve = self._convergence(run.profile, work / "train", ckpt, data) if run.measures_convergence else None
         evals = self._evaluate(run, ckpt, data, work)
         result = {
             "run_id": run.run_id, "table_config": run.config.name, "policy_type": run.config.policy_type,
             "tokenizer": run.config.tokenizer, "task": run.task, "train_seed": run.train_seed,
             "profile": asdict(p), "train_command": train_cmd, "train_wall_s": train_s,
             "train_s_per_1000_steps": 1000 * train_s / p.steps, "checkpoint": str(ckpt), "columns": evals,
+            **({"validation_curve": curve} if curve is not None else {}),
             "finished_utc": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
         }
         _write_json(done, result)
         return result
+
+    def _convergence(self, p, train_dir: Path, last: Path, data: dict) -> list[dict]:
+        """Action L1 on the validation demonstrations at every kept checkpoint, then only the last one is kept."""
+        from lerobot_histat.metrics.validation_loss import validation_l1
+
+        curve = []
+        for step, model in step_checkpoints(train_dir):
+            v = validation_l1(model, data["val_root"], data["val_repo_id"], batches=p.val_batches,
+                              batch_size=p.batch_size, device=p.device)
+            curve.append({"step": step, **v})
+            logger.info("validation action L1 at step %d: %.4f (%d frames)", step, v["l1"], v["frames"])
+        for step, model in step_checkpoints(train_dir):
+            if model.parent.resolve() != last.parent.resolve():
+                shutil.rmtree(model.parent)  # the curve is written; the runs keep their last checkpoint only
+        return curve
 
     def _evaluate(self, run: Run, ckpt: Path, data: dict, work: Path) -> dict[str, dict]:
         p, env_args = run.profile, list(TASKS[run.task].env_args)
