@@ -65,12 +65,11 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
-from lerobot_histat.bench.compare_report import choose, label, markdown  # noqa: F401  (label: used by tests)
-from lerobot_histat.bench.compare_runs import (  # noqa: F401  (re-exported: the tests reach them through here)
-    Calibration, Run, budget_steps, cached_calibration, calibrate, execute, parse_train_log, sec_per_step, utc_now,
+from lerobot_histat.bench.compare_report import choose, markdown
+from lerobot_histat.bench.compare_runs import (
+    Calibration, Run, budget_steps, cached_calibration, calibrate, execute, utc_now,
 )
 from lerobot_histat.bench.machine import machine_info
-from lerobot_histat.bench.stats import wilson  # noqa: F401
 
 logger = logging.getLogger("policy_compare")
 

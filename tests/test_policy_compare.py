@@ -7,13 +7,15 @@ from __future__ import annotations
 import json
 import re
 import shlex
+from dataclasses import asdict
 from pathlib import Path
 
 import pytest
 
 from benchmarks import policy_compare as pc
-from lerobot_histat.bench import compare_runs
+from lerobot_histat.bench import compare_report, compare_runs
 from lerobot_histat.bench.machine import machine_info
+from lerobot_histat.bench.stats import wilson
 
 REPO_ID = "local/pc_test"
 
@@ -74,30 +76,30 @@ def _opt(cmd: list[str], key: str) -> str | None:
 
 
 def test_wilson_interval_numbers():
-    lo, hi = pc.wilson(3, 50)
+    lo, hi = wilson(3, 50)
     assert (round(lo, 3), round(hi, 3)) == (0.021, 0.162)  # the demo's 3/50 -> 2-16%
-    lo, hi = pc.wilson(25, 50)
+    lo, hi = wilson(25, 50)
     assert (round(lo, 3), round(hi, 3)) == (0.366, 0.634)
-    assert pc.wilson(0, 10)[0] == 0.0 and round(pc.wilson(0, 10)[1], 3) == 0.278
-    assert pc.wilson(10, 10)[1] == 1.0
-    assert pc.wilson(0, 0) == (0.0, 1.0)  # no episodes: nothing known
+    assert wilson(0, 10)[0] == 0.0 and round(wilson(0, 10)[1], 3) == 0.278
+    assert wilson(10, 10)[1] == 1.0
+    assert wilson(0, 0) == (0.0, 1.0)  # no episodes: nothing known
 
 
 def test_log_parsing_skips_the_warm_up_window_and_budget_gives_steps():
-    windows = pc.parse_train_log(CANNED_LOG)
+    windows = compare_runs.parse_train_log(CANNED_LOG)
     assert [w["step"] for w in windows] == [10, 20, 30, 40]
     assert windows[0] == {"step": 10, "updt_s": 0.4, "data_s": 0.5}
-    updt, data, total = pc.sec_per_step(windows)  # windows 2-4 only
+    updt, data, total = compare_runs.sec_per_step(windows)  # windows 2-4 only
     assert updt == pytest.approx(0.24) and data == pytest.approx(0.01) and total == pytest.approx(0.25)
-    assert pc.budget_steps(30, total) == 7200  # 30 min / 0.25 s
-    assert pc.budget_steps(0.5, 0.7) == 43  # round(30 / 0.7) = round(42.86)
-    assert pc.budget_steps(0.001, 10.0) == 1  # never zero steps
-    big = pc.parse_train_log("step:2K smpl:32K ep:1 epch:3.0 loss:0.1 updt_s:0.300 data_s:0.001")
+    assert compare_runs.budget_steps(30, total) == 7200  # 30 min / 0.25 s
+    assert compare_runs.budget_steps(0.5, 0.7) == 43  # round(30 / 0.7) = round(42.86)
+    assert compare_runs.budget_steps(0.001, 10.0) == 1  # never zero steps
+    big = compare_runs.parse_train_log("step:2K smpl:32K ep:1 epch:3.0 loss:0.1 updt_s:0.300 data_s:0.001")
     assert big[0]["step"] == 2000  # format_big_number's "2K"
     with pytest.raises(ValueError, match="raise --calibration_steps"):
-        pc.sec_per_step(windows[:1])
+        compare_runs.sec_per_step(windows[:1])
     with pytest.raises(ValueError, match="must be > 0"):
-        pc.budget_steps(10, 0.0)
+        compare_runs.budget_steps(10, 0.0)
 
 
 def test_dry_run_gives_each_policy_its_own_settings_and_every_lr(dataset, icrt_args, tmp_path, capsys):
@@ -170,10 +172,10 @@ def test_calibration_times_the_log_and_leaves_no_checkpoint(dataset, icrt_args, 
         return 21.0
 
     monkeypatch.setattr(compare_runs, "run_logged", fake_train)
-    cal = pc.calibrate(pc.Calibration("act", cmd, 40, 10), cal_dir, args)
+    cal = compare_runs.calibrate(compare_runs.Calibration("act", cmd, 40, 10), cal_dir, args)
     assert cal.sec_per_step == pytest.approx(0.25) and len(cal.windows) == 4 and cal.wall_s == 21.0
     assert not (cal_dir / "train").exists() and (cal_dir / "train.log").is_file()
-    again = pc.calibrate(pc.Calibration("act", cmd, 40, 10), cal_dir, args)  # same command: reused
+    again = compare_runs.calibrate(compare_runs.Calibration("act", cmd, 40, 10), cal_dir, args)  # same command: reused
     assert len(calls) == 1 and again.sec_per_step == pytest.approx(0.25)
 
 
@@ -242,21 +244,21 @@ def test_finished_runs_are_reused_and_the_lr_is_chosen_on_the_selection_seeds(da
     for run, run_dir in pc.plan_runs(args, tmp_path, {"act": 5, "act_histat": 5}):
         k, ks = outcome[(run.policy, run.lr)]
         (run_dir / "train" / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
-        finished = pc.Run(**{**pc.asdict(run), "train_s": 60.0, "trained_utc": "t", "eval_s": 30.0,
-                             "successes": k, "n_episodes": 4, "wilson_95": pc.wilson(k, 4), "select_s": 9.0,
+        finished = compare_runs.Run(**{**asdict(run), "train_s": 60.0, "trained_utc": "t", "eval_s": 30.0,
+                             "successes": k, "n_episodes": 4, "wilson_95": wilson(k, 4), "select_s": 9.0,
                              "select_successes": ks, "select_n_episodes": 2,
-                             "select_wilson_95": pc.wilson(ks, 2)})
-        (run_dir / "run.json").write_text(json.dumps(pc.asdict(finished)))
-        again = pc.execute(run, run_dir, args)
+                             "select_wilson_95": wilson(ks, 2)})
+        (run_dir / "run.json").write_text(json.dumps(asdict(finished)))
+        again = compare_runs.execute(run, run_dir, args)
         assert (again.successes, again.select_successes, again.train_s) == (k, ks, 60.0)
-        done.append({**pc.asdict(again), "name": again.name})
+        done.append({**asdict(again), "name": again.name})
 
-    chosen = pc.choose(done, select=True)
+    chosen = compare_report.choose(done, select=True)
     assert {p: r["lr"] for p, r in chosen.items()} == {"act": 3e-4, "act_histat": 1e-4}  # tie -> first lr
-    assert pc.choose(done, select=False)["act"]["lr"] == 1e-4
+    assert compare_report.choose(done, select=False)["act"]["lr"] == 1e-4
     settings = {**vars(args), "root": str(args.root),
                 "policy_defaults": {p: pc.merge(pc.policy_defaults(args, p)) for p in args.policies}}
-    table = pc.markdown({"settings": settings, "machine": machine_info(), "finished_utc": "now", "runs": done})
+    table = compare_report.markdown({"settings": settings, "machine": machine_info(), "finished_utc": "now", "runs": done})
     assert "| act (cVAE) | 0.0003 | 5 | 1/4 | 25% | 5-70% |" in table  # chosen lr's MAIN-seed result
     assert "| act_histat + histat | 0.0001 | 5 | 2/4 | 50% |" in table
     assert "chosen on 2 other episodes (seeds 200000..200001)" in table
