@@ -26,21 +26,13 @@ def validation_l1(checkpoint: str | Path, root: str | Path, repo_id: str, *, bat
     """Mean action L1 (``l1``) and total loss (``loss``) of ``checkpoint`` over ``batches * batch_size`` frames of
     the LeRobotDataset at ``root`` (drawn with ``seed``: the same frames for every checkpoint of a run), as
     ``lerobot-train`` builds a batch (the policy's delta timestamps, its pre-processor); ``frames``: how many."""
-    from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-    import lerobot_histat
+    from lerobot_histat.bench.loading import load_for_eval
 
-    lerobot_histat.register()
-    checkpoint = str(checkpoint)
-    cfg = PreTrainedConfig.from_pretrained(checkpoint)
-    cfg.device = device
-    policy = get_policy_class(cfg.type).from_pretrained(checkpoint, config=cfg)
-    policy.eval()
-    pre, _ = make_pre_post_processors(cfg, pretrained_path=checkpoint,
-                                      preprocessor_overrides={"device_processor": {"device": device}})
+    policy, pre, _ = load_for_eval(str(checkpoint), device)  # in eval mode: no training noise, no dropout
+    cfg = policy.config
     if cfg.type == "icrt_histat" and getattr(cfg, "use_prompt", False):
         from lerobot_histat.policies.icrt_histat.processor_icrt_histat import find_context_step
 
