@@ -153,7 +153,8 @@ def runtime_table(all_runs: list[Run], results: dict) -> tuple[str, list[dict]]:
             train = sum(r["train_s_per_1000_steps"] for r in d) / len(d)
             ev = sum(sum(c["eval_s"] for c in r["columns"].values()) / len(r["columns"]) for r in d) / len(d)
             curve = curves[tok]
-            final = f"{curve[-1][1]:.4f} ({sum(bool(r.get('validation_curve')) for r in d)} seeds)" if curve else "-"
+            measured = sum(bool(r.get("validation_curve")) for r in d)
+            final = f"{curve[-1][1]:.4f} ({measured} seed{'s' if measured != 1 else ''})" if curve else "-"
             if threshold is None:
                 reach, steps = ("not measured: " + ("no validation curve" if not curve else
                                                      "the other tokenizer has none")), None
