@@ -24,9 +24,9 @@ import torch
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
 
 from lerobot_histat.bench.loading import load_for_eval as load
-from lerobot_histat.metrics.prompt_following import family_env_config as env_config
+from lerobot_histat.envs.maniskill import state_block
+from lerobot_histat.metrics.prompt_following import family_env_config as env_config, named_cube_to_zone_cm
 
-OFFSETS_AT = 30  # environment_state: 21 cube pose values and 9 zone centre values, then TCP -> cube (3 each)
 
 
 def main(argv=None) -> int:
@@ -69,14 +69,15 @@ def main(argv=None) -> int:
                 action = env_post({"action": action})["action"][0].numpy()
                 if action[-1] < 0 and row["closed_at"] is None:  # the first close command
                     es = obs["environment_state"]
-                    d = [float(np.linalg.norm(es[OFFSETS_AT + 3 * i: OFFSETS_AT + 3 * i + 2])) for i in range(3)]
+                    d = [float(np.linalg.norm(state_block(es, v.task, f"tcp_to_{c}_cube")[:2]))
+                         for c in CUBE_TO_ZONE.cubes]
                     row.update(closed_at=t, nearest=CUBE_TO_ZONE.cubes[int(np.argmin(d))], target=v.cube,
                                xy_to_target_cm=100 * d[target], xy_to_nearest_cm=100 * min(d))
                     if not a.full:
                         break
                 obs, _, term, trunc, info = env.step(action)
                 if a.full:
-                    z_cm = 100 * float(obs["environment_state"][7 * target + 2])  # cube poses come first, 7 each
+                    z_cm = 100 * float(state_block(obs["environment_state"], v.task, f"{v.cube}_cube_pose")[2])
                     row["named_cube_max_z_cm"] = round(max(row["named_cube_max_z_cm"], z_cm), 2)
                     if bool(info.get("is_success", False)):
                         row["success"] = True
@@ -84,9 +85,7 @@ def main(argv=None) -> int:
                     if term or trunc:
                         break
             if a.full:  # where the named cube ended, from the named zone's centre
-                es, zone = obs["environment_state"], CUBE_TO_ZONE.zones.index(v.zone)
-                row["final_named_cube_to_zone_cm"] = round(100 * float(np.linalg.norm(
-                    es[7 * target: 7 * target + 2] - es[21 + 3 * zone: 23 + 3 * zone])), 2)
+                row["final_named_cube_to_zone_cm"] = named_cube_to_zone_cm(obs["environment_state"], v)
             rows.append(row)
             print(row, flush=True)
         env.close()

@@ -39,7 +39,8 @@ from torch import nn
 
 from lerobot_histat.bench.machine import machine_line
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
-from lerobot_histat.metrics.prompt_following import family_env_config
+from lerobot_histat.envs.maniskill import state_block
+from lerobot_histat.metrics.prompt_following import family_env_config, named_cube_to_zone_cm
 
 CUBES, ZONES = CUBE_TO_ZONE.cubes, CUBE_TO_ZONE.zones
 
@@ -162,7 +163,7 @@ def train(kind: str, data: dict, steps: int, batch: int, seed: int, history: int
     # carry frames of held-out episodes: the named cube held up (> 4 cm), gripper closed, moving, > 3 cm from
     # the named zone; the offsets are from the named cube to each zone
     env, rows = data["env"], np.arange(len(a))
-    cube_xyz = np.stack([env[:, 7 * i: 7 * i + 3] for i in range(len(CUBES))], 1)[rows, target]
+    cube_xyz = np.stack([env[:, [names.index(f"{c}_cube_pose_{ax}") for ax in "xyz"]] for c in CUBES], 1)[rows, target]
     zone_xy = np.stack([env[:, [names.index(f"{z}_zone_pos_{ax}") for ax in "xy"]] for z in ZONES], 1)
     to_zones = zone_xy - cube_xyz[:, None, :2]
     zone_target = env[:, [names.index(f"task_zone_{z}") for z in ZONES]].argmax(1)
@@ -171,7 +172,8 @@ def train(kind: str, data: dict, steps: int, batch: int, seed: int, history: int
     ca = np.isin(va, np.nonzero(carry)[0])
 
     def points_at(move: np.ndarray, off: np.ndarray, want: np.ndarray) -> float:
-        cos = (move[:, None] * off).sum(-1) / (np.linalg.norm(move, axis=-1)[:, None] * np.linalg.norm(off, axis=-1) + 1e-9)
+        norms = np.linalg.norm(move, axis=-1)[:, None] * np.linalg.norm(off, axis=-1)
+        cos = (move[:, None] * off).sum(-1) / (norms + 1e-9)
         return float((cos.argmax(1) == want).mean()) if len(want) else float("nan")
 
     def points_at_target(pred_norm: np.ndarray) -> float:
@@ -236,18 +238,16 @@ def rollouts(model: nn.Module, stats: dict, per_pair: int, history: int = 0) -> 
                     act = model(torch.from_numpy((x - stats["mu"]) / stats["sd"])[None])[0].numpy()
                 act = act * stats["asd"] + stats["amu"]
                 memory.push(raw, np.clip(act, -1, 1))
-                z_cm = round(100 * float(obs["environment_state"][7 * target + 2]), 2)
+                es = obs["environment_state"]
+                z_cm = round(100 * float(state_block(es, v.task, f"{v.cube}_cube_pose")[2]), 2)
                 if row["named_cube_max_z_cm"] > 4.0 and z_cm < 3.0 and "came_down_at" not in row:
                     # the lifted cube is back on the table: released by the policy (an open command in the last
                     # 3 steps) or slipped; and how far from the named zone
-                    es, zi = obs["environment_state"], CUBE_TO_ZONE.zones.index(v.zone)
                     row.update(came_down_at=t, released=bool(any(m[-1] > 0 for m in memory.actions[-3:])),
-                               came_down_to_zone_cm=round(100 * float(np.linalg.norm(
-                                   es[7 * target: 7 * target + 2] - es[21 + 3 * zi: 23 + 3 * zi])), 2))
+                               came_down_to_zone_cm=named_cube_to_zone_cm(es, v))
                 row["named_cube_max_z_cm"] = max(row["named_cube_max_z_cm"], z_cm)
                 if act[-1] < 0 and row["closed_at"] is None:
-                    es = obs["environment_state"]
-                    d = [float(np.linalg.norm(es[30 + 3 * i: 32 + 3 * i])) for i in range(3)]
+                    d = [float(np.linalg.norm(state_block(es, v.task, f"tcp_to_{c}_cube")[:2])) for c in CUBES]
                     row.update(closed_at=t, nearest_is_named=int(np.argmin(d)) == target,
                                xy_to_named_cm=round(100 * d[target], 2))
                 obs, _, term, trunc, info = env.step(np.clip(act, -1, 1))
@@ -257,11 +257,9 @@ def rollouts(model: nn.Module, stats: dict, per_pair: int, history: int = 0) -> 
                 if term or trunc:
                     break
             es = obs["environment_state"]  # where the named cube ended up (why an episode failed)
-            z = CUBE_TO_ZONE.zones.index(v.zone)
             row.update(steps=t + 1, final_gripper_open=bool(act[-1] > 0),
-                       final_named_cube_z_cm=round(100 * float(es[7 * target + 2]), 2),
-                       final_named_cube_to_zone_cm=round(100 * float(np.linalg.norm(
-                           es[7 * target: 7 * target + 2] - es[21 + 3 * z: 23 + 3 * z])), 2))
+                       final_named_cube_z_cm=round(100 * float(state_block(es, v.task, f"{v.cube}_cube_pose")[2]), 2),
+                       final_named_cube_to_zone_cm=named_cube_to_zone_cm(es, v))
             rows.append(row)
         env.close()
     closed = [r for r in rows if r["closed_at"] is not None]

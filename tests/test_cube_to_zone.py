@@ -99,3 +99,20 @@ def test_expert_solves_its_pair_and_only_its_pair(family_envs, task):
     want = np.zeros((3, 3), dtype=bool)
     want[CUBE_TO_ZONE.cubes.index(v.cube), CUBE_TO_ZONE.zones.index(v.zone)] = True
     np.testing.assert_array_equal(placed, want)
+
+
+def test_state_block_reads_each_block_where_the_feature_names_put_it():
+    from lerobot_histat.envs.maniskill import environment_state_names, state_block
+    from lerobot_histat.metrics.prompt_following import named_cube_to_zone_cm
+
+    v = CUBE_TO_ZONE.train[0]
+    names = environment_state_names(v.task)
+    state = np.arange(len(names), dtype=np.float32)  # each value is its own index
+    for block in (f"{v.cube}_cube_pose", f"{v.zone}_zone_pos", "tcp_to_blue_cube", "tcp_to_white_zone"):
+        got = state_block(state, v.task, block)
+        assert [names[int(i)] for i in got] == [n for n in names if n.startswith(block + "_")]
+    with pytest.raises(KeyError, match="no block 'cube_pose'"):
+        state_block(state, v.task, "cube_pose")
+    state = np.zeros(len(names), dtype=np.float32)
+    state[names.index(f"{v.cube}_cube_pose_x")], state[names.index(f"{v.zone}_zone_pos_y")] = 0.03, -0.04
+    assert named_cube_to_zone_cm(state, v) == pytest.approx(5.0)

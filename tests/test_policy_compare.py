@@ -258,7 +258,8 @@ def test_finished_runs_are_reused_and_the_lr_is_chosen_on_the_selection_seeds(da
     assert compare_report.choose(done, select=False)["act"]["lr"] == 1e-4
     settings = {**vars(args), "root": str(args.root),
                 "policy_defaults": {p: pc.merge(pc.policy_defaults(args, p)) for p in args.policies}}
-    table = compare_report.markdown({"settings": settings, "machine": machine_info(), "finished_utc": "now", "runs": done})
+    table = compare_report.markdown({"settings": settings, "machine": machine_info(), "finished_utc": "now",
+                                     "runs": done})
     assert "| act (cVAE) | 0.0003 | 5 | 1/4 | 25% | 5-70% |" in table  # chosen lr's MAIN-seed result
     assert "| act_histat + histat | 0.0001 | 5 | 2/4 | 50% |" in table
     assert "chosen on 2 other episodes (seeds 200000..200001)" in table

@@ -20,6 +20,7 @@ from lerobot_histat.suite.lerobot_cli import read_eval_info, run_logged  # offli
 
 logger = logging.getLogger("policy_compare")
 
+
 @dataclass
 class Run:
     policy: str

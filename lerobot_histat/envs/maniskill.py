@@ -139,6 +139,18 @@ def environment_state_names(task: str) -> list[str]:
     return names
 
 
+def state_block(state: np.ndarray, task: str, block: str) -> np.ndarray:
+    """The values of one block of ``task``'s ``environment_state`` (e.g. ``red_cube_pose``: 7 values, or
+    ``tcp_to_red_cube``: 3), wherever the task's layout (``state_blocks``) puts it."""
+    start = 0
+    for name, size in TASKS[task].state_blocks:
+        if name == block:
+            return state[..., start: start + size]
+        start += size
+    raise KeyError(f"{task}'s environment_state has no block {block!r}; it has "
+                   f"{[name for name, _ in TASKS[task].state_blocks]}")
+
+
 def action_names(control_mode: str) -> list[str]:
     if "joint" in control_mode:
         return [f"joint_{i}" for i in range(7)] + ["gripper"]

@@ -29,7 +29,8 @@ from lerobot_histat.experts.evaluate import wilson_interval
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["EpisodeOutcome", "run_prompted_episodes", "replay_prompts", "summarise", "other_pair"]
+__all__ = ["EpisodeOutcome", "named_cube_to_zone_cm", "run_prompted_episodes", "replay_prompts", "summarise",
+           "other_pair"]
 
 
 @dataclass
@@ -49,6 +50,15 @@ class EpisodeOutcome:
     @property
     def followed_prompt(self) -> bool:
         return self.prompt_task is not None and self.placed == self.prompt_task
+
+
+def named_cube_to_zone_cm(state: np.ndarray, variant: TaskVariant) -> float:
+    """Horizontal distance, in cm, from the variant's cube to its zone's centre in an ``environment_state``."""
+    from lerobot_histat.envs.maniskill import state_block
+
+    cube = state_block(state, variant.task, f"{variant.cube}_cube_pose")[:2]
+    zone = state_block(state, variant.task, f"{variant.zone}_zone_pos")[:2]
+    return round(100 * float(np.linalg.norm(cube - zone)), 2)
 
 
 def _first_placed(placed: np.ndarray) -> str | None:

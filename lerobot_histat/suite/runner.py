@@ -44,8 +44,8 @@ class Suite:
         """Record the task's demonstrations (and prompts for the family) unless already recorded."""
         root = self.work / "data" / task
         out: dict[str, Path | str] = {"root": root / "train", "repo_id": f"local/suite_{task}_train"}
-        jobs = [("train", out["root"], out["repo_id"], profile.demos, first_seed("demonstrations"),
-                 [v.task for v in CUBE_TO_ZONE.train] if TASKS[task].family else None)]
+        train_tasks = [v.task for v in CUBE_TO_ZONE.train] if TASKS[task].family else None
+        jobs = [("train", out["root"], out["repo_id"], profile.demos, first_seed("demonstrations"), train_tasks)]
         if TASKS[task].family:
             out["prompt_root"], out["prompt_repo_id"] = root / "prompts", f"local/suite_{task}_prompts"
             jobs.append(("prompts", out["prompt_root"], out["prompt_repo_id"], profile.prompt_demos,
@@ -53,7 +53,7 @@ class Suite:
         if profile.val_demos:  # demonstrations on validation seeds: the convergence curves are scored on them
             out["val_root"], out["val_repo_id"] = root / "validation", f"local/suite_{task}_validation"
             jobs.append(("validation", out["val_root"], out["val_repo_id"], profile.val_demos,
-                         first_seed("validation"), jobs[0][5]))
+                         first_seed("validation"), train_tasks))
         for what, dst, repo, n, seed, tasks in jobs:
             marker = dst / ".suite_recorded.json"
             if marker.is_file():
