@@ -136,3 +136,43 @@ def test_seed_ranges_are_disjoint_and_refuse_to_spill():
     # the in-context family reads the same ranges
     assert CUBE_TO_ZONE.seeds["test"] == first_seed("test")
     assert CUBE_TO_ZONE.seeds["prompt_demos"] == first_seed("prompts")
+
+
+def test_act_search_runs_one_seed_on_validation_seeds_and_reuses_a_finished_identical_training(tmp_path):
+    from lerobot_histat.suite.plan import ACT_SEARCH_CHUNKING, ACT_SEARCH_LRS
+    from lerobot_histat.suite.runner import Suite
+
+    cpu = get_profile("cpu")
+    search = plan(cpu, ["act_search"])
+    assert len(search) == len(ACT_SEARCH_LRS) * len(ACT_SEARCH_CHUNKING)
+    assert {r.train_seed for r in search} == {cpu.train_seeds[0]} and {r.eval_seeds for r in search} == {"validation"}
+    assert all(r.run_id.endswith("__validation") for r in search)
+    # each grid point's chunking replaces the profile's, its lr is passed to both of ACT's lrs
+    point = next(r for r in search if "lr 0.0003, chunk 10" in r.config.name)
+    args = point.train_args()
+    assert "--policy.chunk_size=10" in args and "--policy.chunk_size=30" not in args
+    assert "--policy.optimizer_lr=0.0003" in args and "--policy.optimizer_lr_backbone=0.0003" in args
+    # the grid point at LeRobot's setting trains as the main table's ACT does: one training, two run ids
+    (main_act,) = [r for r in plan(cpu, ["main"], ["PickCube"]) if r.config.policy_type == "act" and r.train_seed == 1]
+    twin = next(r for r in search if r.training_id == main_act.training_id)
+    assert twin.run_id != main_act.run_id and main_act.run_id == main_act.training_id
+    assert len({r.training_id for r in search}) == len(search)
+
+    suite = Suite(tmp_path / "work", tmp_path / "results")
+    assert suite._finished_twin(twin) is None
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    suite.runs_dir.mkdir(parents=True)
+    (suite.runs_dir / f"{main_act.run_id}.json").write_text(json.dumps({"run_id": main_act.run_id,
+                                                                          "checkpoint": str(ckpt)}))
+    assert suite._finished_twin(twin)["run_id"] == main_act.run_id
+    assert suite._finished_twin(main_act) is None  # a run is not its own twin
+    ckpt.rmdir()
+    assert suite._finished_twin(twin) is None  # its checkpoint is gone: train again
+
+    seen = []
+    suite._eval_cell = lambda base, cells, n, p, out: seen.append(cells) or {}
+    suite._evaluate(twin, ckpt, {}, tmp_path / "w")
+    suite._evaluate(main_act, ckpt, {}, tmp_path / "w")
+    from lerobot_histat.seeds import first_seed
+    assert seen == [[(None, first_seed("validation"))], [(None, first_seed("test"))]]

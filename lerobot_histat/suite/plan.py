@@ -45,6 +45,8 @@ class Config:
     args: tuple[str, ...] = ()
     #: tokenizer whose trained latents the smoothness table scores (None: no tokenizer to score)
     tokenizer: str | None = None
+    #: ACT chunking options replacing the profile's (the ACT search's grid points); None = the profile's
+    act_args: tuple[str, ...] | None = None
 
     @property
     def uses_prompt(self) -> bool:
@@ -66,6 +68,21 @@ def act_histat(tok: str) -> Config:
     return Config(f"ACT + {TOKENIZER_LABELS[tok]}", "act_histat", (f"--policy.tokenizer.type={tok}",), tokenizer=tok)
 
 
+#: the ACT family's search grid (on validation seeds, one training seed): LeRobot's lr and two around our
+#: policy's, each with ACT's documented chunking (30 actions, temporal ensemble) and with plain chunks of 10
+ACT_SEARCH_LRS = ("1e-05", "0.0001", "0.0003")
+ACT_SEARCH_CHUNKING = {
+    "chunk 30, temporal ensemble 0.01": ("--policy.chunk_size=30", "--policy.n_action_steps=1",
+                                         "--policy.temporal_ensemble_coeff=0.01"),
+    "chunk 10, 10 steps per call": ("--policy.chunk_size=10", "--policy.n_action_steps=10"),
+}
+
+
+def act_search_point(lr: str, chunking: str) -> Config:
+    lr_args = () if lr == "1e-05" else (f"--policy.optimizer_lr={lr}", f"--policy.optimizer_lr_backbone={lr}")
+    return Config(f"LeRobot ACT, lr {lr}, {chunking}", "act", lr_args, act_args=ACT_SEARCH_CHUNKING[chunking])
+
+
 BC_TRANSFORMER = Config("BC-Transformer", "icrt_histat", ("--policy.tokenizer.type=mlp", "--policy.use_prompt=false"))
 LEROBOT_ACT = Config("LeRobot ACT", "act")
 
@@ -82,6 +99,9 @@ TABLES: dict[str, tuple[str, tuple[Config, ...], tuple[str, ...]]] = {
         icrt("histat", "--policy.tokenizer.hierarchical=false", name="+ spatiotemporal reconstruction"),
         icrt("histat", "--policy.tokenizer.temporal_reconstruction=false", name="+ hierarchical clustering"),
         icrt("histat", name="+ both (HiST-AT)")), ("PickCube",)),
+    "act_search": ("LeRobot ACT's lr and chunking, chosen on validation seeds (the ACT rows then use the best)",
+                   tuple(act_search_point(lr, c) for c in ACT_SEARCH_CHUNKING for lr in ACT_SEARCH_LRS),
+                   ("PickCube",)),
     "codebook": ("Codebook sizes (Table VII) and lambda_temp (Table VIII)", (
         *(icrt("histat", *_non_default(n_sub_codes=z, n_codes=a), name=f"HiST-AT N_z={z}, N_a={a}")
           for z, a in ((32, 16), (64, 16), (64, 32))),
@@ -90,6 +110,8 @@ TABLES: dict[str, tuple[str, tuple[Config, ...], tuple[str, ...]]] = {
 }
 #: the tokenizers whose runs the runtime table (Table X) compares, convergence included
 CONVERGENCE_TOKENIZERS = ("histat", "lipvq")
+#: tables that make a choice: one training seed, evaluated on validation seeds (never on test seeds)
+SEARCH_TABLES = frozenset({"act_search"})
 #: tables computed from other tables' runs (no runs of their own)
 DERIVED_TABLES = {"smoothness": "main", "runtime": "main"}
 
@@ -100,12 +122,15 @@ class Run:
     task: str
     train_seed: int
     profile: Profile
+    #: seed range the run is evaluated on (``lerobot_histat.seeds``): "test", or "validation" for a search
+    eval_seeds: str = "test"
 
     def train_args(self) -> tuple[str, ...]:
         """Everything that makes this run's training (the run id hashes it)."""
         defaults = ("--policy.tokenizer.type=histat",) if self.config.policy_type == "icrt_histat" else ()
         own = self.config.args or defaults
-        return (f"--policy.type={self.config.policy_type}", *own, *self.profile.args_for(self.config.policy_type))
+        return (f"--policy.type={self.config.policy_type}", *own,
+                *self.profile.args_for(self.config.policy_type, self.config.act_args))
 
     @property
     def measures_convergence(self) -> bool:
@@ -115,13 +140,19 @@ class Run:
                 and self.config.args in {(f"--policy.tokenizer.type={t}",) for t in CONVERGENCE_TOKENIZERS})
 
     @property
-    def run_id(self) -> str:
+    def training_id(self) -> str:
+        """What the training is (task, options, seed, budget): runs with the same one train identically."""
         key = json.dumps([self.task, self.train_args(), self.train_seed, self.profile.name, self.profile.demos,
                           self.profile.steps, self.profile.batch_size])
         # not the row label: two tables naming the same training differently share the run
         tok = next((a.split("=", 1)[1] for a in self.train_args() if a.startswith("--policy.tokenizer.type=")), "")
         kind = f"{self.config.policy_type}-{tok}" if tok else self.config.policy_type
         return f"{self.task}__{kind}__{hashlib.sha1(key.encode()).hexdigest()[:8]}__s{self.train_seed}"
+
+    @property
+    def run_id(self) -> str:
+        # a search run may train exactly as a table's run does; its own id keeps its validation figures apart
+        return self.training_id + ("" if self.eval_seeds == "test" else f"__{self.eval_seeds}")
 
 
 def table_names() -> list[str]:
@@ -145,8 +176,9 @@ def plan(profile: Profile, tables: list[str], tasks: list[str] | None = None) ->
         for task in table_tasks:
             if tasks and task not in tasks:
                 continue
+            search = name in SEARCH_TABLES
             for config in configs:
-                for seed in profile.train_seeds:
-                    run = Run(config, task, seed, profile)
+                for seed in profile.train_seeds[:1] if search else profile.train_seeds:
+                    run = Run(config, task, seed, profile, "validation" if search else "test")
                     runs.setdefault(run.run_id, run)
     return list(runs.values())

@@ -38,9 +38,12 @@ class Profile:
     #: batches of ``batch_size`` frames each checkpoint is scored on
     val_batches: int = 8
 
-    def args_for(self, policy_type: str) -> tuple[str, ...]:
+    def args_for(self, policy_type: str, act_args: tuple[str, ...] | None = None) -> tuple[str, ...]:
+        """Options the profile adds to a run of ``policy_type``; ``act_args`` (an ACT search point) replaces
+        the profile's own ACT chunking."""
         extra = (self.policy_args or {}).get(policy_type, ())
-        return (*extra, *(self.act_args if policy_type in ("act", "act_histat") else ()))
+        chunking = self.act_args if act_args is None else act_args
+        return (*extra, *(chunking if policy_type in ("act", "act_histat") else ()))
 
 
 _TINY_ICRT = ("--policy.d_model=32", "--policy.n_layers=1", "--policy.n_heads=2", "--policy.state_hidden_dim=32",

@@ -83,6 +83,15 @@ class Suite:
             logger.info("%s: restarting an interrupted run from nothing", run.run_id)
             shutil.rmtree(work)
         p = run.profile
+        twin = self._finished_twin(run)
+        if twin is not None:  # e.g. a search point that is a table's setting: evaluate its checkpoint again
+            logger.info("%s: trains as the finished %s did; evaluating its checkpoint", run.run_id, twin["run_id"])
+            ckpt = Path(twin["checkpoint"])
+            result = {**twin, "run_id": run.run_id, "table_config": run.config.name, "eval_seeds": run.eval_seeds,
+                      "training_of": twin["run_id"], "columns": self._evaluate(run, ckpt, data, work),
+                      "finished_utc": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
+            _write_json(done, result)
+            return result
         train_cmd = [cli("lerobot-train"), *run.train_args(), f"--dataset.repo_id={data['repo_id']}",
                      f"--dataset.root={data['root']}", f"--policy.device={p.device}", "--policy.push_to_hub=false",
                      "--wandb.enable=false", f"--batch_size={p.batch_size}", f"--steps={p.steps}",
@@ -100,6 +109,7 @@ class Suite:
         result = {
             "run_id": run.run_id, "table_config": run.config.name, "policy_type": run.config.policy_type,
             "tokenizer": run.config.tokenizer, "task": run.task, "train_seed": run.train_seed,
+            "eval_seeds": run.eval_seeds,
             "profile": asdict(p), "train_command": train_cmd, "train_wall_s": train_s,
             "train_s_per_1000_steps": 1000 * train_s / p.steps, "checkpoint": str(ckpt), "columns": evals,
             **({"validation_curve": curve} if curve is not None else {}),
@@ -107,6 +117,17 @@ class Suite:
         }
         _write_json(done, result)
         return result
+
+    def _finished_twin(self, run: Run) -> dict | None:
+        """The result of a finished run that trained exactly as ``run`` does and whose checkpoint is still
+        there (the same training evaluated on another seed range), or None."""
+        for twin_id in (run.training_id, *(f"{run.training_id}__{p}" for p in ("validation", "test"))):
+            path = self.runs_dir / f"{twin_id}.json"
+            if twin_id != run.run_id and path.is_file():
+                other = json.loads(path.read_text())
+                if Path(other["checkpoint"]).is_dir():
+                    return other
+        return None
 
     def _convergence(self, p, train_dir: Path, last: Path, data: dict) -> list[dict]:
         """Action L1 on the validation demonstrations at every kept checkpoint, then only the last one is kept."""
@@ -126,16 +147,17 @@ class Suite:
     def _evaluate(self, run: Run, ckpt: Path, data: dict, work: Path) -> dict[str, dict]:
         p, env_args = run.profile, list(TASKS[run.task].env_args)
         base = [cli("lerobot-eval"), f"--policy.path={ckpt}", f"--policy.device={p.device}"]
-        test = first_seed("test")
         if not TASKS[run.task].family:
-            return {"task": self._eval_cell(base + env_args, [(None, test)], p.eval_episodes, p, work / "eval")}
+            first = first_seed(run.eval_seeds)
+            return {"task": self._eval_cell(base + env_args, [(None, first)], p.eval_episodes, p, work / "eval")}
         prompt = ([f"--policy.prompt_dataset_root={data['prompt_root']}",
                    f"--policy.prompt_dataset_repo_id={data['prompt_repo_id']}"] if run.config.uses_prompt else [])
         columns = {}
         for column, pairs, held_out in (("trained pairs", CUBE_TO_ZONE.train, False),
                                         ("held-out pairs", CUBE_TO_ZONE.held_out, True)):
             per_pair = math.ceil(p.eval_episodes / len(pairs))
-            cells = [(v.task, CUBE_TO_ZONE.rollout_seeds("test", held_out, k, 1)[0]) for k, v in enumerate(pairs)]
+            cells = [(v.task, CUBE_TO_ZONE.rollout_seeds(run.eval_seeds, held_out, k, 1)[0])
+                     for k, v in enumerate(pairs)]
             columns[column] = self._eval_cell(base + env_args + prompt, cells, per_pair, p,
                                               work / f"eval_{column.split()[0]}")
         return columns
