@@ -208,7 +208,8 @@ def write_report(tables: list[str], all_runs: list[Run], results_dir: Path, prof
                  header: str = "") -> Path:
     results = load_results(Path(results_dir) / "runs")
     mine = [results[r.run_id] for r in all_runs if r.run_id in results]
-    train_h = sum(d["train_wall_s"] for d in mine) / 3600
+    # a run that evaluated another run's checkpoint (``training_of``) trained nothing itself
+    train_h = sum(d["train_wall_s"] for d in mine if "training_of" not in d) / 3600
     eval_h = sum(c["eval_s"] for d in mine for c in d["columns"].values()) / 3600
     cost = (f"{len(mine)}/{len(all_runs)} runs finished; their training took {train_h:.2f} h and evaluation "
             f"{eval_h:.2f} h of wall time (recording: `record_*.log` and `.suite_recorded.json` under the work dir).")
