@@ -79,6 +79,7 @@ ACT_SEARCH_CHUNKING = {
 
 
 def act_search_point(lr: str, chunking: str) -> Config:
+    # LeRobot's own lr is not passed: that point then trains exactly as the main table's LeRobot ACT does
     lr_args = () if lr == "1e-05" else (f"--policy.optimizer_lr={lr}", f"--policy.optimizer_lr_backbone={lr}")
     return Config(f"LeRobot ACT, lr {lr}, {chunking}", "act", lr_args, act_args=ACT_SEARCH_CHUNKING[chunking])
 
@@ -112,6 +113,12 @@ TABLES: dict[str, tuple[str, tuple[Config, ...], tuple[str, ...]]] = {
 CONVERGENCE_TOKENIZERS = ("histat", "lipvq")
 #: tables that make a choice: one training seed, evaluated on validation seeds (never on test seeds)
 SEARCH_TABLES = frozenset({"act_search"})
+
+
+def table_seeds(name: str, profile: Profile) -> tuple[str, tuple[int, ...]]:
+    """The seed range a table's runs are evaluated on, and their training seeds."""
+    return ("validation", profile.train_seeds[:1]) if name in SEARCH_TABLES else ("test", profile.train_seeds)
+
 #: tables computed from other tables' runs (no runs of their own)
 DERIVED_TABLES = {"smoothness": "main", "runtime": "main"}
 
@@ -176,9 +183,9 @@ def plan(profile: Profile, tables: list[str], tasks: list[str] | None = None) ->
         for task in table_tasks:
             if tasks and task not in tasks:
                 continue
-            search = name in SEARCH_TABLES
+            eval_seeds, train_seeds = table_seeds(name, profile)
             for config in configs:
-                for seed in profile.train_seeds[:1] if search else profile.train_seeds:
-                    run = Run(config, task, seed, profile, "validation" if search else "test")
+                for seed in train_seeds:
+                    run = Run(config, task, seed, profile, eval_seeds)
                     runs.setdefault(run.run_id, run)
     return list(runs.values())

@@ -12,8 +12,8 @@ import logging
 from pathlib import Path
 
 from lerobot_histat.experts.evaluate import wilson_interval
-from lerobot_histat.suite.plan import (CONVERGENCE_TOKENIZERS, DERIVED_TABLES, SEARCH_TABLES, TABLES, TASKS,
-                                      TOKENIZER_LABELS, Run)
+from lerobot_histat.suite.plan import (CONVERGENCE_TOKENIZERS, DERIVED_TABLES, TABLES, TASKS, TOKENIZER_LABELS,
+                                      Run, table_seeds)
 
 logger = logging.getLogger(__name__)
 # The paper's Table IX (500 action latents on RoboCasa) and Table X (A100, RoboCasa).
@@ -51,8 +51,7 @@ def _fmt(c: dict | None) -> str:
 def success_table(name: str, all_runs: list[Run], results: dict, profile) -> tuple[str, list[dict]]:
     title, configs, tasks = TABLES[name]
     heads = [(t, col) for t in tasks for col in columns_of(t)]
-    search = name in SEARCH_TABLES
-    episodes, seeds = ("validation", profile.train_seeds[:1]) if search else ("test", profile.train_seeds)
+    episodes, seeds = table_seeds(name, profile)
     lines = [f"## {title}", "", f"Profile `{profile.name}`: {profile.demos} demonstrations per task, {profile.steps} "
              f"steps x batch {profile.batch_size}, {profile.eval_episodes} {episodes} episodes per seed and column, "
              f"training seeds {list(seeds)}. Cell: success over all finished seeds' {episodes} episodes "
@@ -64,7 +63,7 @@ def success_table(name: str, all_runs: list[Run], results: dict, profile) -> tup
         cells = []
         for task, col in heads:
             runs = [r for r in all_runs if r.config.args == config.args and r.config.policy_type == config.policy_type
-                    and r.config.act_args == config.act_args and r.task == task and (r.eval_seeds != "test") == search]
+                    and r.config.act_args == config.act_args and r.task == task and r.eval_seeds == episodes]
             c = cell(runs, results, col)
             cells.append(_fmt(c))
             rows.append({"table": name, "configuration": config.name, "task": task, "column": col, **(c or {})})

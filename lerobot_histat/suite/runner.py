@@ -121,7 +121,7 @@ class Suite:
     def _finished_twin(self, run: Run) -> dict | None:
         """The result of a finished run that trained exactly as ``run`` does and whose checkpoint is still
         there (the same training evaluated on another seed range), or None."""
-        for twin_id in (run.training_id, *(f"{run.training_id}__{p}" for p in ("validation", "test"))):
+        for twin_id in (run.training_id, f"{run.training_id}__validation"):  # a test run's id is its training's
             path = self.runs_dir / f"{twin_id}.json"
             if twin_id != run.run_id and path.is_file():
                 other = json.loads(path.read_text())
