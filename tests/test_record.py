@@ -365,6 +365,27 @@ def test_workers_record_the_same_episodes_in_the_same_order(tmp_path):
     assert len(pids) <= 2
 
 
+def test_action_noise_perturbs_the_executed_arm_action_and_records_the_clean_one(tmp_path):
+    """--action_noise (DART): the env receives the expert's action plus noise on every dimension but the last
+    (the gripper's place), the dataset keeps the expert's action. The fake env moves the dot by 0.1 x the
+    executed action, so the state's steps tell what was executed."""
+    moved = {}
+    for noise in (0.0, 0.3):
+        root = tmp_path / f"noise{noise}"
+        cfg = make_cfg(root, num_episodes=3, use_videos=False, seed=3, action_noise=noise)
+        rec.record_dataset(cfg, expert_factory=SeededExperts())
+        ds = load(root).hf_dataset
+        pos = np.stack([np.asarray(p) for p in ds["observation.state"]])
+        act = np.stack([np.asarray(a) for a in ds["action"]])
+        same_episode = np.asarray(ds["episode_index"])[1:] == np.asarray(ds["episode_index"])[:-1]
+        moved[noise] = (pos[1:] - pos[:-1])[same_episode] - 0.1 * act[:-1][same_episode]
+    np.testing.assert_allclose(moved[0.0], 0.0, atol=1e-6)
+    np.testing.assert_allclose(moved[0.3][:, -1], 0.0, atol=1e-6)  # the last dimension: never perturbed
+    assert np.abs(moved[0.3][:, 0]).mean() > 0.01  # 0.1 x N(0, 0.3): mean |.| about 0.024
+    with pytest.raises(ValueError, match="--action_noise"):
+        make_cfg(tmp_path / "bad", action_noise=-0.1)
+
+
 def test_unpicklable_expert_factory_falls_back_to_one_worker(tmp_path, caplog):
     expert = SeededFakeExpert(tmp_path / "rollouts.txt")
     reports = rec.record_dataset(make_cfg(tmp_path / "ds", num_episodes=2, num_workers=2),

@@ -40,6 +40,11 @@ class RecordConfig:
     #: (for an expert that is deterministic given the seed). Never more than the episodes still needed;
     #: an expert factory that cannot be pickled (a lambda) falls back to 1 with a warning
     num_workers: int = 0
+    #: standard deviation of Gaussian noise added to the *executed* arm action (every dimension but the
+    #: gripper, in normalised action units); the dataset keeps the expert's clean action. DART (Laskey et al.
+    #: 2017): the demonstrations then show the expert correcting small errors like a learnt policy's, states
+    #: a clean expert never visits. 0 = off (the executed action is the recorded one)
+    action_noise: float = 0.0
 
     def __post_init__(self) -> None:
         if self.num_episodes < 0:
@@ -48,6 +53,8 @@ class RecordConfig:
             raise ValueError(f"--checkpoint_every must be >= 1, got {self.checkpoint_every}")
         if self.max_attempts < 0:
             raise ValueError(f"--max_attempts must be >= 0 (0 = automatic), got {self.max_attempts}")
+        if self.action_noise < 0:
+            raise ValueError(f"--action_noise is a standard deviation and must be >= 0, got {self.action_noise}")
         if self.num_workers < 0:
             raise ValueError(f"--num_workers must be >= 0 (0 = one per CPU core), got {self.num_workers}")
         if isinstance(self.extra_tasks, str):

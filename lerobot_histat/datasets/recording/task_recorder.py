@@ -111,6 +111,8 @@ class TaskRecorder:
         """Run one expert episode from ``env.reset(seed)``; frames go to ``add_frame``. (success, length)."""
         obs, info = self.env.reset(seed=seed)
         self.expert.reset(self.env, np.random.default_rng(seed))
+        # its own stream (why: the expert's draws, and so a clean recording of this seed, stay as they were)
+        noise_rng = np.random.default_rng([seed, 1])
         success = False
         for t in range(self.limit):
             action = np.asarray(self.expert.act(self.env), dtype=np.float32).reshape(self.env.action_space.shape)
@@ -118,11 +120,20 @@ class TaskRecorder:
             frame["action"] = action.reshape(-1)
             frame["task"] = self.description
             add_frame(frame)
-            obs, _reward, terminated, truncated, info = self.env.step(action)
+            obs, _reward, terminated, truncated, info = self.env.step(self.executed(action, noise_rng))
             success = bool(info.get("is_success", False))
             if success or terminated or truncated:
                 return success, t + 1
         return success, self.limit
+
+    def executed(self, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The action sent to the env: the expert's, plus ``--action_noise`` on the arm (never the gripper)."""
+        if not self.cfg.action_noise:
+            return action
+        flat = action.reshape(-1).copy()
+        flat[:-1] += rng.normal(0.0, self.cfg.action_noise, size=flat.size - 1).astype(np.float32)
+        low, high = self.env.action_space.low.reshape(-1), self.env.action_space.high.reshape(-1)
+        return np.clip(flat, low, high).reshape(action.shape)
 
     def episode(self, seed: int) -> tuple[bool, list[dict]]:
         """:meth:`rollout` into a list: (success, the frames ``add_frame`` would have received)."""
