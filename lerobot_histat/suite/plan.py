@@ -113,14 +113,13 @@ TABLES: dict[str, tuple[str, tuple[Config, ...], tuple[str, ...]]] = {
 CONVERGENCE_TOKENIZERS = ("histat", "lipvq")
 #: tables that make a choice: one training seed, evaluated on validation seeds (never on test seeds)
 SEARCH_TABLES = frozenset({"act_search"})
+#: tables computed from other tables' runs (no runs of their own)
+DERIVED_TABLES = {"smoothness": "main", "runtime": "main"}
 
 
 def table_seeds(name: str, profile: Profile) -> tuple[str, tuple[int, ...]]:
     """The seed range a table's runs are evaluated on, and their training seeds."""
     return ("validation", profile.train_seeds[:1]) if name in SEARCH_TABLES else ("test", profile.train_seeds)
-
-#: tables computed from other tables' runs (no runs of their own)
-DERIVED_TABLES = {"smoothness": "main", "runtime": "main"}
 
 
 @dataclass(frozen=True)
