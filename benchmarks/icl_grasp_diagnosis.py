@@ -84,8 +84,12 @@ def main(argv=None) -> int:
                         break
                     if term or trunc:
                         break
-            if a.full:  # where the named cube ended, from the named zone's centre
+            if a.full:  # where the named cube ended, from the named zone's centre; its height; the gripper
                 row["final_named_cube_to_zone_cm"] = named_cube_to_zone_cm(obs["environment_state"], v)
+                row["final_named_cube_z_cm"] = round(
+                    100 * float(state_block(obs["environment_state"], v.task, f"{v.cube}_cube_pose")[2]), 2)
+                row["final_gripper_open"] = bool(action[-1] > 0)
+                row["steps"] = t + 1
             rows.append(row)
             print(row, flush=True)
         env.close()

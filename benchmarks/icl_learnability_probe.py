@@ -1,13 +1,23 @@
 """Is CubeToZone learnable from its state at all, when the policy is TOLD the pair? A probe outside ICRT.
 
-Trains two small single-step state policies on the oracle dataset (the pair's one-hots in
+Trains small single-step state policies on the oracle dataset (the pair's one-hots in
 ``observation.environment_state``; ``benchmarks/icl_oracle_data.py``) in a plain PyTorch loop, many times more
 samples per second than ``lerobot-train`` gives ICRT on this CPU:
 
 - ``flat``: an MLP over the whole state;
 - ``readout``: the same MLP plus one cross-attention readout over per-object tokens (each cube's pose and
   gripper offset, each zone's centre and offset; taken from the feature names), which can pick the named
-  object's features by attention instead of gating them through an MLP.
+  object's features by attention instead of gating them through an MLP;
+- ``pointer``: a softmax over the three cubes and one over the three zones, and the picked object's own
+  features (exactly: the argmax, straight-through) beside the trunk's state, one hidden layer after them;
+  trained by the action loss only. ``pointer_mix``: the pick as a latent variable (a mixture likelihood over
+  the nine hypotheses). ``pointer_ce``: ``pointer`` whose pick is also trained to name the pair's cube and zone
+  (cross-entropy: icrt_histat's ``object_pointer_label_weight``); ``pointer_ce_deep``: with three hidden
+  layers after the picked features, as icrt_histat's ``ObjectPointer`` + head
+  (``lerobot_histat/policies/object_pointer.py``). Their curves also report how often the pick is right.
+
+``--named`` instead appends the named cube's and zone's features to every input (the selection solved by
+hand): what a policy could reach if it picked the right objects.
 
 It reports the held-out-episode L1, how often the predicted motion points at the named cube on the approach
 (frames with the gripper open and more than 3 cm from every cube), and closed-loop rollouts on validation
@@ -94,6 +104,23 @@ class History:
         self.actions.append(action.astype(np.float32))
 
 
+def named_features(names: list[str], offset: int):
+    """A function appending the NAMED cube's and zone's features (selected by the task one-hots) to each row:
+    the goal-relative observation a policy would have if selecting the pair's objects were solved; separates
+    "which object" from "how to act on it"."""
+    hot_c = [offset + names.index(f"task_cube_{c}") for c in CUBES]
+    hot_z = [offset + names.index(f"task_zone_{z}") for z in ZONES]
+    blocks = [[offset + i for i, n in enumerate(names) if n.startswith(o) or n.startswith(f"tcp_to_{o}")]
+              for o in [f"{c}_cube" for c in CUBES] + [f"{z}_zone" for z in ZONES]]
+    cube_idx, zone_idx = np.array(blocks[:3]), np.array(blocks[3:])
+
+    def append(x: np.ndarray) -> np.ndarray:
+        c, z = x[:, hot_c].argmax(1), x[:, hot_z].argmax(1)
+        rows = np.arange(len(x))[:, None]
+        return np.concatenate([x, x[rows, cube_idx[c]], x[rows, zone_idx[z]]], 1).astype(np.float32)
+    return append
+
+
 def mlp(*dims: int) -> nn.Sequential:
     layers: list[nn.Module] = []
     for a, b in zip(dims[:-1], dims[1:]):
@@ -135,6 +162,68 @@ class Readout(nn.Module):
         return self.out(torch.cat([h, v[:, 0]], -1))
 
 
+class Pointer(nn.Module):
+    """MLP trunk that POINTS: a softmax over the three cubes and one over the three zones, and the pointed-at
+    object's own input features (a weighted sum of the raw, normalised features) go to the output MLP beside the
+    trunk's state. A differentiable ``--named``: the selection is learnt, the features stay exact."""
+
+    def __init__(self, d_in: int, d_out: int, groups: list[np.ndarray], out_hidden: int = 1):
+        super().__init__()
+        self.groups = [torch.as_tensor(g) for g in groups]  # each (members, features) input indices
+        self.trunk = mlp(d_in, 512, 512)
+        self.logits = nn.ModuleList(nn.Linear(512, len(g)) for g in groups)
+        self.out = mlp(512 + sum(g.shape[1] for g in groups), *[512] * out_hidden, d_out)
+
+    def forward(self, x):
+        h = self.trunk(x)
+        picked = []
+        for head, g in zip(self.logits, self.groups):
+            soft = head(h).softmax(-1)
+            w = nn.functional.one_hot(soft.argmax(-1), soft.shape[-1]).to(soft.dtype) + soft - soft.detach()
+            picked.append((w[..., None] * x[:, g]).sum(1))  # exactly the argmax's features (straight-through)
+        return self.out(torch.cat([h, *picked], -1))
+
+
+class PointerMix(nn.Module):
+    """The pointer as a latent variable: the output MLP proposes an action for EACH (cube, zone) hypothesis
+    from that pair's own features, and training maximises the mixture likelihood
+    ``sum_cz w_c w_z exp(-L1_cz / tau)``, so the pointer learns from how well each hypothesis explains the
+    demonstrated action (an E-step), not only through a blurred average of the members. Acts on the most
+    probable hypothesis."""
+
+    def __init__(self, d_in: int, d_out: int, groups: list[np.ndarray], tau: float = 0.1):
+        super().__init__()
+        self.groups, self.tau = [torch.as_tensor(g) for g in groups], tau
+        self.trunk = mlp(d_in, 512, 512)
+        self.logits = nn.ModuleList(nn.Linear(512, len(g)) for g in groups)
+        self.out = mlp(512 + sum(g.shape[1] for g in groups), 512, d_out)
+
+    def hypotheses(self, x):
+        h = self.trunk(x)
+        logw = [head(h).log_softmax(-1) for head in self.logits]  # (B, 3) each
+        (gc, gz), (lc, lz) = self.groups, logw
+        xc, xz = x[:, gc], x[:, gz]  # (B, 3, Fc), (B, 3, Fz)
+        nc, nz = len(gc), len(gz)
+        inp = torch.cat([h[:, None, None].expand(-1, nc, nz, -1), xc[:, :, None].expand(-1, -1, nz, -1),
+                         xz[:, None].expand(-1, nc, -1, -1)], -1)
+        return self.out(inp).flatten(1, 2), (lc[:, :, None] + lz[:, None]).flatten(1)  # (B, 9, A), (B, 9)
+
+    def loss(self, x, a):
+        pred, logw = self.hypotheses(x)
+        l1 = (pred - a[:, None]).abs().mean(-1)
+        return -(logw - l1 / self.tau).logsumexp(-1).mean() * self.tau
+
+    def forward(self, x):
+        pred, logw = self.hypotheses(x)
+        return pred[torch.arange(len(x)), logw.argmax(-1)]
+
+
+def object_groups(names: list[str], offset: int) -> list[np.ndarray]:
+    """(members, features) input indices of the cube group and the zone group (pose/centre + gripper offset)."""
+    return [np.array([[offset + i for i, n in enumerate(names) if n.startswith(o) or n.startswith(f"tcp_to_{o}")]
+                      for o in members]) for members in ([f"{c}_cube" for c in CUBES], [f"{z}_zone" for z in ZONES])]
+
+
 def objects_of(names: list[str], offset: int) -> list[list[int]]:
     """Per cube/zone: the input indices whose feature name mentions it (pose/centre and gripper offset)."""
     return [[offset + i for i, n in enumerate(names) if f"{o}_" in n and not n.startswith("task_")]
@@ -142,14 +231,22 @@ def objects_of(names: list[str], offset: int) -> list[list[int]]:
 
 
 def train(kind: str, data: dict, steps: int, batch: int, seed: int, history: int = 0,
-          windows: int = 0) -> tuple[nn.Module, dict, list]:
+          windows: int = 0, named: bool = False) -> tuple[nn.Module, dict, list]:
     torch.manual_seed(seed)
     a, val = data["action"], data["episode"] % 10 == 0
-    x = with_history(data["x"], a, data["episode"], data["frame"], history)
+    x = named_features(data["names"], data["state_dim"])(data["x"]) if named else data["x"]
+    x = with_history(x, a, data["episode"], data["frame"], history)
     stats = {"mu": x[~val].mean(0), "sd": x[~val].std(0) + 1e-6, "amu": a[~val].mean(0), "asd": a[~val].std(0) + 1e-6}
     xn, an = torch.tensor((x - stats["mu"]) / stats["sd"]), torch.tensor((a - stats["amu"]) / stats["asd"])
-    model = Flat(x.shape[1], a.shape[1]) if kind == "flat" else Readout(
-        x.shape[1], a.shape[1], objects_of(data["names"], data["state_dim"]))
+    if kind == "flat":
+        model = Flat(x.shape[1], a.shape[1])
+    elif kind in ("pointer", "pointer_ce", "pointer_ce_deep"):
+        model = Pointer(x.shape[1], a.shape[1], object_groups(data["names"], data["state_dim"]),
+                        out_hidden=3 if kind.endswith("_deep") else 1)
+    elif kind == "pointer_mix":  # trunk/logits as Pointer's, so the pointer diagnostics apply
+        model = PointerMix(x.shape[1], a.shape[1], object_groups(data["names"], data["state_dim"]))
+    else:
+        model = Readout(x.shape[1], a.shape[1], objects_of(data["names"], data["state_dim"]))
     opt = torch.optim.AdamW(model.parameters(), 1e-3, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     tr, va = np.nonzero(~val)[0], np.nonzero(val)[0]
@@ -186,6 +283,8 @@ def train(kind: str, data: dict, steps: int, batch: int, seed: int, history: int
 
     expert_carry = points_at(a[carry][:, :2], to_zones[carry], zone_target[carry])  # the demonstrations' own score
 
+    labels = [torch.from_numpy(target).long(), torch.from_numpy(
+        data["env"][:, [names.index(f"task_zone_{z}") for z in ZONES]].argmax(1)).long()]
     curve, t0 = [], time.perf_counter()
     # Windowed batches (``windows`` > 0): ``windows`` episodes per batch, ``batch // windows`` consecutive frames
     # of each, as ICRT's query windows; the same frames per batch from fewer layouts.
@@ -202,7 +301,10 @@ def train(kind: str, data: dict, steps: int, batch: int, seed: int, history: int
             b = torch.from_numpy(np.concatenate(picked))
         else:
             b = torch.from_numpy(tr[np.random.randint(len(tr), size=batch)])
-        loss = (model(xn[b]) - an[b]).abs().mean()
+        loss = model.loss(xn[b], an[b]) if hasattr(model, "loss") else (model(xn[b]) - an[b]).abs().mean()
+        if kind.startswith("pointer_ce"):  # the pointer also names the pair's cube and zone (icrt_histat's label loss)
+            h = model.trunk(xn[b])
+            loss = loss + sum(nn.functional.cross_entropy(head(h), t[b]) for head, t in zip(model.logits, labels))
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -215,12 +317,20 @@ def train(kind: str, data: dict, steps: int, batch: int, seed: int, history: int
                           "approach_points_at_named_cube": round(points_at_target(pred), 3),
                           "carry_points_at_named_zone": round(carries_to_zone(pred), 3),
                           "expert_carry_points_at_named_zone": round(expert_carry, 3)})
+            if hasattr(model, "logits"):  # the pointer's pick on held-out frames vs the pair's cube and zone
+                with torch.no_grad():
+                    h = model.trunk(xn[va])
+                    for name, head, t in zip(("cube", "zone"), model.logits, labels):
+                        w = head(h).softmax(-1)
+                        curve[-1][f"pointer_{name}_right"] = round(float((w.argmax(-1) == t[va]).float().mean()), 3)
+                        curve[-1][f"pointer_{name}_weight_on_named"] = round(
+                            float(w[torch.arange(len(va)), t[va]].mean()), 3)
             print(kind, curve[-1], flush=True)
     model.eval()
     return model, stats, curve
 
 
-def rollouts(model: nn.Module, stats: dict, per_pair: int, history: int = 0) -> dict:
+def rollouts(model: nn.Module, stats: dict, per_pair: int, history: int = 0, named=None) -> dict:
     """Closed loop on validation seeds of the six trained pairs (``history``: as trained)."""
     rows = []
     for k, v in enumerate(CUBE_TO_ZONE.train):
@@ -233,6 +343,7 @@ def rollouts(model: nn.Module, stats: dict, per_pair: int, history: int = 0) -> 
             memory = History(history, len(stats["amu"]))
             for t in range(cfg.episode_length):
                 raw = np.concatenate([obs["agent_pos"], obs["environment_state"]]).astype(np.float32)
+                raw = named(raw[None])[0] if named else raw
                 x = memory.features(raw)
                 with torch.no_grad():
                     act = model(torch.from_numpy((x - stats["mu"]) / stats["sd"])[None])[0].numpy()
@@ -285,6 +396,8 @@ def main(argv=None) -> int:
     p.add_argument("--windows", type=int, default=0,
                    help="batches of this many episodes, batch_size/windows consecutive frames each (ICRT's "
                         "query windows); 0: frames drawn independently")
+    p.add_argument("--named", action="store_true",
+                   help="also feed the named cube's and zone's features (the selection solved: a diagnostic)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1: leaves a core to a job beside it)")
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(argv)
@@ -293,8 +406,9 @@ def main(argv=None) -> int:
     result = {"machine": machine_line(), "command": "python " + " ".join(sys.argv), "frames": len(data["x"]),
               "episodes": int(len(np.unique(data["episode"]))), "models": {}}
     for kind in a.models.split(","):
-        model, stats, curve = train(kind, data, a.steps, a.batch_size, a.seed, a.history, a.windows)
-        closed_loop = rollouts(model, stats, a.per_pair, a.history)
+        model, stats, curve = train(kind, data, a.steps, a.batch_size, a.seed, a.history, a.windows, a.named)
+        named = named_features(data["names"], data["state_dim"]) if a.named else None
+        closed_loop = rollouts(model, stats, a.per_pair, a.history, named)
         result["models"][kind] = {"curve": curve, "samples_seen": a.steps * a.batch_size, "closed_loop": closed_loop}
         print(kind, {k: v for k, v in closed_loop.items() if k != "rows"}, flush=True)
     if a.out:

@@ -24,6 +24,7 @@ RECORD_WORKERS=${DEMO_ICL_RECORD_WORKERS:-0}  # 0 = every core
 BASELINES=${DEMO_ICL_BASELINES:-0}
 OUT=${DEMO_ICL_OUT:-outputs/demo_icl}
 EXTRA_TRAIN_ARGS=${DEMO_ICL_TRAIN_ARGS:-}
+POINTER=${DEMO_ICL_POINTER:-1}              # 1: the object pointer over the cubes and the zones (0: plain head)
 
 export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
@@ -36,6 +37,10 @@ done_stage() { echo "--- $1 took $((SECONDS - STAGE_T0)) s (total $((SECONDS - T
 split() { $PY -c "from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE as F; $1"; }
 
 TRAIN_TASKS=$(split "print(','.join(v.task for v in F.train))")
+POINTER_ARGS=()
+if [ "$POINTER" = 1 ]; then
+  POINTER_ARGS=("--policy.object_pointer_groups=$(split "import json; print(json.dumps(F.object_groups))")")
+fi
 ALL_TASKS=$(split "print(','.join(F.variants))")
 HELD_OUT=$(split "print(F.held_out[0].task)")
 HELD_OUT_TEXT=$(split "print(F.held_out[0].description)")
@@ -61,7 +66,8 @@ train() {  # train <out dir> <data root> <repo_id> [extra args]
   $BIN/lerobot-train --policy.type=icrt_histat --policy.tokenizer.type=histat \
     --dataset.repo_id="$repo" --dataset.root="$data" --policy.device="$DEVICE" --policy.push_to_hub=false \
     --wandb.enable=false --batch_size="$BATCH" --steps="$STEPS" --save_freq="$STEPS" --log_freq=100 \
-    --num_workers=2 --output_dir="$dir" --job_name=demo_icl --policy.max_prompt_steps="$PROMPT_STEPS" "$@" \
+    --num_workers=2 --output_dir="$dir" --job_name=demo_icl --policy.max_prompt_steps="$PROMPT_STEPS" \
+    "${POINTER_ARGS[@]}" "$@" \
     $EXTRA_TRAIN_ARGS 2>&1 | tee "$dir.log"
 }
 

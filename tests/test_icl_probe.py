@@ -26,3 +26,23 @@ def test_rollout_history_matches_the_training_features_across_an_episode_boundar
     # the second episode's first frame sees nothing of the first episode
     assert not trained[lengths[0], 4:].any()
     assert with_history(x, a, episode, frame, 0) is x
+
+
+def test_named_features_append_the_named_cubes_and_zones_own_features():
+    from benchmarks.icl_learnability_probe import named_features
+    from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
+    from lerobot_histat.envs.maniskill import environment_state_names
+
+    names = environment_state_names("CubeToZone-red-white-v1") + CUBE_TO_ZONE.one_hot_names
+    state_dim = 3
+    x = np.random.default_rng(1).normal(size=(2, state_dim + len(names))).astype(np.float32)
+    hots = [state_dim + names.index(n) for n in CUBE_TO_ZONE.one_hot_names]
+    x[:, hots] = 0
+    x[0, state_dim + names.index("task_cube_green")] = x[0, state_dim + names.index("task_zone_white")] = 1
+    x[1, state_dim + names.index("task_cube_red")] = x[1, state_dim + names.index("task_zone_yellow")] = 1
+    out = named_features(names, state_dim)(x)
+    extra = [n for n in names if n.startswith("green_cube") or n.startswith("tcp_to_green_cube")] + \
+            [n for n in names if n.startswith("white_zone") or n.startswith("tcp_to_white_zone")]
+    np.testing.assert_array_equal(out[0, x.shape[1]:], x[0, [state_dim + names.index(n) for n in extra]])
+    assert out.shape == (2, x.shape[1] + 10 + 6)
+    assert out[1, x.shape[1]] == x[1, state_dim + names.index("red_cube_pose_x")]

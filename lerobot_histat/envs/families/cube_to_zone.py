@@ -99,6 +99,12 @@ class TaskFamily:
         return np.concatenate([np.eye(len(self.cubes), dtype=np.float32)[self.cubes.index(variant.cube)],
                                np.eye(len(self.zones), dtype=np.float32)[self.zones.index(variant.zone)]])
 
+    @property
+    def object_groups(self) -> list[str]:
+        """The policy's object pointer groups (``--policy.object_pointer_groups``): the cubes, the zones, as
+        the environment-state feature names spell them."""
+        return [",".join(f"{c}_cube" for c in self.cubes), ",".join(f"{z}_zone" for z in self.zones)]
+
     def variants_pairs(self) -> list[tuple[str, str]]:
         """Every (cube, zone) pair, cubes first."""
         return [(c, z) for c in self.cubes for z in self.zones]

@@ -84,6 +84,18 @@ class ICRTHistatConfig(PreTrainedConfig):
         tokenizer_lr, tokenizer_weight_decay: the tokenizer's own AdamW param group (LipVQ-VAE: 1e-3/1e-4).
         action_proj_hidden_dim: hidden width of the MLP from the tokenizer's embedding to an action token.
         head_hidden_dim: hidden width of the MLP head from a decoder state to an action chunk.
+        object_pointer_groups: groups of alike objects in ``observation.environment_state``, each a
+            comma-separated list of object names as they appear in the feature names (CubeToZone:
+            ``'["red_cube,green_cube,blue_cube","yellow_zone,purple_zone,white_zone"]'``). Per group the head
+            points at one member (a softmax from the decoder state) and reads that member's features
+            (``policies/object_pointer.py``: why). Empty = off (the default; single-object tasks need none).
+        object_pointer_index: the groups resolved to input indices, filled from the dataset's feature names
+            when training starts and saved with the checkpoint; not set by hand.
+        object_pointer_label_weight: weight of the pointer's training cross-entropy against the objects the
+            episode's task text names (``policies/object_pointer.py``: the action loss alone does not teach it
+            to point); 0 = trained by the action loss only. 0.1: at 1.0 the pointer learnt as fast but the
+            action loss lagged (CubeToZone training L1 0.48 at step 500 against 0.34 at step 400 with 0;
+            results/icl/train_icrt_pointer_*_log.txt).
         use_prompt: False gives the BC-Transformer baseline (no prompt, same code path).
         max_prompt_steps, prompt_subsample: cap on prompt length; longer prompts are subsampled uniformly
             over the whole episode (``'uniform'``, keeps first and last frames) or cut to the first
@@ -156,6 +168,9 @@ class ICRTHistatConfig(PreTrainedConfig):
     tokenizer_weight_decay: float = 1e-4
     action_proj_hidden_dim: int = 256
     head_hidden_dim: int = 256
+    object_pointer_groups: list[str] = field(default_factory=list)
+    object_pointer_index: list[list[list[int]]] | None = None
+    object_pointer_label_weight: float = 0.1
 
     # Prompts.
     use_prompt: bool = True
@@ -219,6 +234,8 @@ class ICRTHistatConfig(PreTrainedConfig):
                 f"a training sequence has up to 2 * (max_prompt_steps + n_query_steps) = {need} tokens but "
                 f"max_seq_len={self.max_seq_len}; raise --policy.max_seq_len or lower --policy.max_prompt_steps"
             )
+        if self.object_pointer_label_weight < 0:
+            _invalid(f"--policy.object_pointer_label_weight must be >= 0, got {self.object_pointer_label_weight}")
         check_tokenizer_options(self)
 
     # -- LeRobot hooks ------------------------------------------------------------------------------

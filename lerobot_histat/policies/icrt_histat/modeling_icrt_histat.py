@@ -48,6 +48,7 @@ from lerobot_histat.policies.icrt_histat.prompts import PromptLibrary, PromptSou
 from lerobot_histat.policies.icrt_histat.rollout import ChunkEnsembler, ICRTRollout, interleave, predict_chunk
 from lerobot_histat.policies.config_utils import check_config_class, check_dataset_features
 from lerobot_histat.policies.model_card import build_model_card
+from lerobot_histat.policies.object_pointer import ObjectPointer, resolve_groups, task_labels
 from lerobot_histat.policies.observation_encoder import ObservationEncoder, mlp
 from lerobot_histat.policies.tokenizer_setup import fit_if_needed, with_tokenizer_group
 from lerobot_histat.policies.transformer import CausalDecoder, DecoderConfig, RolloutContext
@@ -85,6 +86,14 @@ class ICRT(nn.Module):
             d_model=config.d_model, n_layers=config.n_layers, n_heads=config.n_heads,
             ffn_hidden=config.ffn_hidden, dropout=config.dropout, max_seq_len=config.max_seq_len,
         ))
+        self.pointer = None
+        if config.object_pointer_groups:
+            if config.object_pointer_index is None:
+                raise ValueError(
+                    "--policy.object_pointer_groups is set but the groups were never resolved to feature indices "
+                    "(config.object_pointer_index); build the policy with the dataset's metadata (lerobot-train "
+                    "does: ICRTHistatPolicy(config, dataset_meta=...))")
+            self.pointer = ObjectPointer(config.d_model, config.object_pointer_index)
         self.head = mlp(config.d_model, config.head_hidden_dim, config.chunk_size * self.action_dim)
 
     # -- tokens --------------------------------------------------------------------------------------
@@ -143,8 +152,14 @@ class ICRT(nn.Module):
             cache, start = cache.gather(prompt_index), start[prompt_index]
         return self.decoder(query, positions(query_valid, start), query_valid, cache=cache)
 
-    def chunks(self, h: Tensor) -> Tensor:
-        """Decoder states ``(..., D)`` at observation tokens -> action chunks ``(..., chunk_size, A)``."""
+    def chunks(self, h: Tensor, obs: dict[str, Tensor] | None = None) -> Tensor:
+        """Decoder states ``(..., D)`` at observation tokens -> action chunks ``(..., chunk_size, A)``; ``obs``:
+        the (normalised) observations of those tokens, same leading shape, which the object pointer reads."""
+        if self.pointer is not None:
+            if obs is None or OBS_ENV_STATE not in obs:
+                raise ValueError("the object pointer reads observation.environment_state of each query step; "
+                                 "pass the step's observations to ICRT.chunks")
+            h = self.pointer(h, obs[OBS_ENV_STATE])
         return self.head(h).unflatten(-1, (self.config.chunk_size, self.action_dim))
 
 
@@ -192,6 +207,9 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         self.config = config
         if dataset_meta is not None:
             check_dataset_features(self.config, dataset_meta)
+            if config.object_pointer_groups:
+                names = (dataset_meta.features.get(OBS_ENV_STATE) or {}).get("names")
+                config.object_pointer_index = resolve_groups(config.object_pointer_groups, names)
             if config.prompt_dataset_repo_id is None:
                 # The pre-processor draws training prompts from here (and keeps a few for inference).
                 config.prompt_dataset_repo_id = dataset_meta.repo_id
@@ -313,7 +331,8 @@ class ICRTHistatPolicy(PreTrainedPolicy):
             h = m(query, query_valid, p_x, p_valid, batch[PROMPT_INDEX])
         else:
             h = m(query, query_valid)
-        pred = m.chunks(h[:, ::2])  # (B, N, C, A) at the observation tokens
+        h_obs = h[:, ::2]  # decoder states at the query observation tokens (B, N, D)
+        pred = m.chunks(h_obs, batch)  # (B, N, C, A)
 
         # Targets: query step i -> actions i .. i+C-1 (after the L-1 history actions).
         tgt = actions[:, L - 1 :].unfold(1, C, 1).transpose(-1, -2)  # (B, N, C, A)
@@ -324,6 +343,15 @@ class ICRTHistatPolicy(PreTrainedPolicy):
 
         tok_loss, tok_info = weighted_tokenizer_losses(tok_outs)
         info = {"l1_loss": float(l1.detach()), **tok_info}
+        if m.pointer is not None and cfg.object_pointer_label_weight > 0:
+            if "task" not in batch:
+                raise ValueError("the object pointer's training loss needs each sample's task text (batch['task'], "
+                                 "which LeRobotDataset provides); or set --policy.object_pointer_label_weight=0")
+            tasks = [batch["task"]] if isinstance(batch["task"], str) else list(batch["task"])
+            labels = task_labels(cfg.object_pointer_groups, tasks).to(device)
+            ce, acc = m.pointer.label_loss(h_obs, labels, q_valid)
+            tok_loss = tok_loss + cfg.object_pointer_label_weight * ce  # tokenizer + pointer: every auxiliary loss
+            info.update(pointer_ce=float(ce.detach()), pointer_acc=acc)
         info["prompt_steps"] = tok_outs[1][1] / len(prompt["is_pad"]) if cfg.use_prompt else 0.0
         if reduction == "none":
             return per_sample + tok_loss, info

@@ -92,7 +92,7 @@ class ICRTRollout:
             raise ValueError(f"batch size changed from {self.context.batch_size} to {B} mid-rollout; call reset()")
         self._pending_obs.append(obs)
         if self._steps % self.config.n_action_steps == 0:  # a new chunk every n_action_steps steps
-            chunk = model.chunks(self._flush(model)[:, -1])
+            chunk = model.chunks(self._flush(model)[:, -1], obs)
             if self._ensembler is not None:
                 self._ensembler.add(chunk)
             else:
@@ -135,4 +135,5 @@ def predict_chunk(model, config, obs: dict[str, Tensor], batch: dict[str, Any], 
     else:
         query = o_tok
     valid = torch.ones(query.shape[:2], dtype=torch.bool, device=query.device)
-    return model.chunks(model(query, valid, *prompt_tokens(query.shape[0], query.device))[:, -1])
+    return model.chunks(model(query, valid, *prompt_tokens(query.shape[0], query.device))[:, -1],
+                        {k: v[:, -1] for k, v in obs.items()})
