@@ -51,6 +51,7 @@ from lerobot_histat.bench.machine import machine_line
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
 from lerobot_histat.envs.maniskill import state_block
 from lerobot_histat.metrics.prompt_following import family_env_config, named_cube_to_zone_cm
+from lerobot_histat.policies.object_pointer import resolve_groups
 
 CUBES, ZONES = CUBE_TO_ZONE.cubes, CUBE_TO_ZONE.zones
 
@@ -110,9 +111,7 @@ def named_features(names: list[str], offset: int):
     "which object" from "how to act on it"."""
     hot_c = [offset + names.index(f"task_cube_{c}") for c in CUBES]
     hot_z = [offset + names.index(f"task_zone_{z}") for z in ZONES]
-    blocks = [[offset + i for i, n in enumerate(names) if n.startswith(o) or n.startswith(f"tcp_to_{o}")]
-              for o in [f"{c}_cube" for c in CUBES] + [f"{z}_zone" for z in ZONES]]
-    cube_idx, zone_idx = np.array(blocks[:3]), np.array(blocks[3:])
+    cube_idx, zone_idx = object_groups(names, offset)
 
     def append(x: np.ndarray) -> np.ndarray:
         c, z = x[:, hot_c].argmax(1), x[:, hot_z].argmax(1)
@@ -219,9 +218,9 @@ class PointerMix(nn.Module):
 
 
 def object_groups(names: list[str], offset: int) -> list[np.ndarray]:
-    """(members, features) input indices of the cube group and the zone group (pose/centre + gripper offset)."""
-    return [np.array([[offset + i for i, n in enumerate(names) if n.startswith(o) or n.startswith(f"tcp_to_{o}")]
-                      for o in members]) for members in ([f"{c}_cube" for c in CUBES], [f"{z}_zone" for z in ZONES])]
+    """(members, features) input indices of the cube group and the zone group (pose/centre + gripper offset),
+    resolved as icrt_histat's object pointer resolves them."""
+    return [offset + np.array(g) for g in resolve_groups(CUBE_TO_ZONE.object_groups, names)]
 
 
 def objects_of(names: list[str], offset: int) -> list[list[int]]:

@@ -113,7 +113,6 @@ class ObjectPointer(nn.Module):
 
     def __init__(self, d_model: int, groups: list[list[list[int]]]):
         super().__init__()
-        self.n_groups = len(groups)
         for g, members in enumerate(groups):
             self.register_buffer(f"index_{g}", torch.tensor(members, dtype=torch.long), persistent=False)
         self.logits = nn.ModuleList(nn.Linear(d_model, len(members)) for members in groups)
