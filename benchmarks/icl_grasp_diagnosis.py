@@ -26,6 +26,19 @@ from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
 from lerobot_histat.bench.loading import load_for_eval as load
 from lerobot_histat.envs.maniskill import state_block
 from lerobot_histat.metrics.prompt_following import family_env_config as env_config, named_cube_to_zone_cm
+from lerobot_histat.policies.object_pointer import ObjectPointer, group_members
+
+
+def watch_pointer(policy) -> list[list[int]] | None:
+    """The object pointer's pick per group (last decoder position) at every model call, or None without a
+    pointer: whether a failure is a wrong pick (the prompt misread) or a right pick badly acted on."""
+    pointer = next((m for m in policy.modules() if isinstance(m, ObjectPointer)), None)
+    if pointer is None:
+        return None
+    picks: list[list[int]] = []
+    pointer.register_forward_hook(
+        lambda mod, inputs, _out: picks.append([int(w.reshape(-1, w.shape[-1])[-1].argmax()) for w in mod.weights(inputs[0])]))
+    return picks
 
 
 
@@ -47,6 +60,7 @@ def main(argv=None) -> int:
     policy, pre, post = load(a.checkpoint)
     if policy.config.use_prompt:
         policy.use_prompts(a.prompt_root, repo_id=a.prompt_repo_id)
+    picks = watch_pointer(policy)
     pairs = CUBE_TO_ZONE.train if a.column == "trained" else CUBE_TO_ZONE.held_out
     rows = []
     for k, v in enumerate(pairs):
@@ -58,6 +72,8 @@ def main(argv=None) -> int:
         for seed in CUBE_TO_ZONE.rollout_seeds("validation", a.column != "trained", k, a.per_pair):
             obs, _ = env.reset(seed=seed)
             policy.reset()
+            if picks is not None:
+                picks.clear()
             row = {"pair": v.task, "seed": seed, "closed_at": None}
             if a.full:
                 row.update(success=False, named_cube_max_z_cm=0.0)
@@ -90,6 +106,13 @@ def main(argv=None) -> int:
                     100 * float(state_block(obs["environment_state"], v.task, f"{v.cube}_cube_pose")[2]), 2)
                 row["final_gripper_open"] = bool(action[-1] > 0)
                 row["steps"] = t + 1
+            if picks:  # per group, the member the pair names (e.g. "red_cube" in "red_cube,green_cube,blue_cube")
+                named = (f"{v.cube}_cube", f"{v.zone}_zone")
+                for g, group in enumerate(policy.config.object_pointer_groups):
+                    members = group_members(group)
+                    name = next(m for m in members if m in named)
+                    share = np.mean([pick[g] == members.index(name) for pick in picks])
+                    row[f"pointer_names_{name.rsplit('_', 1)[1]}"] = round(float(share), 3)
             rows.append(row)
             print(row, flush=True)
         env.close()
@@ -102,6 +125,9 @@ def main(argv=None) -> int:
     if a.full:
         summary.update(successes=sum(r["success"] for r in rows),
                        lifted_named_cube=sum(r["named_cube_max_z_cm"] > 4.0 for r in rows))
+    if rows and "pointer_names_cube" in rows[0]:  # rollouts whose pointer named the pair in most model calls
+        summary.update(pointer_names_cube=sum(r["pointer_names_cube"] > 0.5 for r in rows),
+                       pointer_names_zone=sum(r["pointer_names_zone"] > 0.5 for r in rows))
     print(json.dumps({k: v for k, v in summary.items() if k != "rows"}))
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)

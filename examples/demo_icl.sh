@@ -25,6 +25,10 @@ BASELINES=${DEMO_ICL_BASELINES:-0}
 OUT=${DEMO_ICL_OUT:-outputs/demo_icl}
 EXTRA_TRAIN_ARGS=${DEMO_ICL_TRAIN_ARGS:-}
 POINTER=${DEMO_ICL_POINTER:-1}              # 1: the object pointer over the cubes and the zones (0: plain head)
+# Steps recorded after the env's success (the expert releases and backs off): the success comes as the cube
+# is let go, so without them a demonstration shows the gripper open in its last frame or two, and no policy
+# trained on them lets go (0/12 rollouts opened with 0, 2026-12-18).
+AFTER_SUCCESS=${DEMO_ICL_AFTER_SUCCESS_STEPS:-12}
 
 export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
@@ -39,7 +43,10 @@ split() { $PY -c "from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_
 TRAIN_TASKS=$(split "print(','.join(v.task for v in F.train))")
 POINTER_ARGS=()
 if [ "$POINTER" = 1 ]; then
-  POINTER_ARGS=("--policy.object_pointer_groups=$(split "import json; print(json.dumps(F.object_groups))")")
+  # the pick from the prompt's frames (each member scored by the group's shared network): with the pick from
+  # the decoder state, held-out pairs got the named cube but a zone trained with that cube
+  POINTER_ARGS=("--policy.object_pointer_groups=$(split "import json; print(json.dumps(F.object_groups))")"
+                --policy.object_pointer_source=prompt)
 fi
 ALL_TASKS=$(split "print(','.join(F.variants))")
 HELD_OUT=$(split "print(F.held_out[0].task)")
@@ -54,7 +61,8 @@ record() {  # record <root> <repo_id> <episodes> <seed> <tasks> [extra args]
   local root=$1 repo=$2 n=$3 seed=$4 tasks=$5; shift 5
   local first=${tasks%%,*} rest=${tasks#*,}
   $BIN/lerobot-histat-record --env.type=maniskill --env.task="$first" --env.obs_type=state "--extra_tasks=[$rest]" \
-    --num_episodes="$n" --root="$root" --repo_id="$repo" --seed="$seed" --num_workers="$RECORD_WORKERS" "$@"
+    --num_episodes="$n" --root="$root" --repo_id="$repo" --seed="$seed" --num_workers="$RECORD_WORKERS" \
+    --after_success_steps="$AFTER_SUCCESS" "$@"
 }
 train() {  # train <out dir> <data root> <repo_id> [extra args]
   local dir=$1 data=$2 repo=$3; shift 3

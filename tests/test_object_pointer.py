@@ -72,8 +72,9 @@ def _cfg(**kw) -> ICRTHistatConfig:
                             tokenizer=TokenizerConfig.get_choice_class("mlp")(), **kw)
 
 
-def test_icrt_with_a_pointer_trains_saves_and_acts_the_same_after_loading(env_ds, tmp_path):
-    cfg = _cfg(object_pointer_groups=["e0,e1,e2"])
+@pytest.mark.parametrize("source", ["decoder", "prompt"])
+def test_icrt_with_a_pointer_trains_saves_and_acts_the_same_after_loading(env_ds, tmp_path, source):
+    cfg = _cfg(object_pointer_groups=["e0,e1,e2"], object_pointer_source=source)
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=env_ds.meta)
     assert policy.config.object_pointer_index == [[[0], [1], [2]]]  # resolved from the dataset's names
@@ -105,6 +106,40 @@ def test_icrt_with_a_pointer_trains_saves_and_acts_the_same_after_loading(env_ds
     torch.testing.assert_close(acts[0], acts[1], atol=1e-6, rtol=0)
 
 
+def test_the_prompt_scorer_scores_each_member_by_its_own_features_with_shared_weights():
+    """Swapping two members' features in the prompt swaps their logits (one network for the group): what makes
+    a pick depend on what the demonstration does with an object, not on which object it is."""
+    pointer = ObjectPointer(4, [[[0, 1], [2, 3], [4, 5]]], source="prompt", context_dim=2)
+    env = torch.randn(2, 5, 6)
+    ctx, pad = torch.randn(2, 5, 2), torch.tensor([[False] * 5, [False, False, False, True, True]])
+    prompt = {"observation.environment_state": env, "observation.state": ctx, "is_pad": pad}
+    logits = pointer.prompt_logits(prompt, ["observation.state"])[0]
+    swapped = env[..., [2, 3, 0, 1, 4, 5]]
+    logits_swapped = pointer.prompt_logits({**prompt, "observation.environment_state": swapped},
+                                           ["observation.state"])[0]
+    torch.testing.assert_close(logits_swapped, logits[:, [1, 0, 2]])
+    # padded frames are never a member's best frame
+    env_junk = env.clone()
+    env_junk[1, 3:] = 1e3
+    junk = pointer.prompt_logits({**prompt, "observation.environment_state": env_junk}, ["observation.state"])[0]
+    torch.testing.assert_close(junk[1], logits[1])
+    # per sample, every step of its rollout reads its prompt's pick
+    h, x = torch.randn(2, 3, 4), torch.randn(2, 3, 6)
+    picked = pointer.picked(h, x, [logits])[0]
+    best = logits.argmax(-1)
+    for b in range(2):
+        torch.testing.assert_close(picked[b], x[b][:, 2 * best[b]: 2 * best[b] + 2])
+    with pytest.raises(ValueError, match="prompt's logits"):
+        pointer(h, x)
+
+
+def test_a_prompt_sourced_pointer_without_prompts_is_refused():
+    with pytest.raises(ValueError, match="object_pointer_source=decoder"):
+        _cfg(object_pointer_groups=["e0,e1"], object_pointer_source="prompt", use_prompt=False)
+    with pytest.raises(ValueError, match="object_pointer_source must be one of"):
+        _cfg(object_pointer_groups=["e0,e1"], object_pointer_source="state")
+
+
 def test_a_pointer_without_resolved_indices_is_refused(env_ds):
     cfg = make_policy(_cfg(), ds_meta=env_ds.meta).config  # features filled in
     cfg.object_pointer_groups = ["e0,e1"]
@@ -118,10 +153,11 @@ def test_task_text_names_the_pointers_targets():
     assert labels.tolist() == [[0, 2], [2, 0], [-1, -1], [-1, 1]]
 
 
-def test_the_pointer_learns_the_named_object_from_the_task_text(env_ds):
+@pytest.mark.parametrize("source", ["decoder", "prompt"])
+def test_the_pointer_learns_the_named_object_from_the_task_text(env_ds, source):
     """The label loss trains the pointer towards the member the task text names (the synthetic tasks' texts
     are rewritten to name feature e0 or e1)."""
-    cfg = _cfg(object_pointer_groups=["e0,e1"])
+    cfg = _cfg(object_pointer_groups=["e0,e1"], object_pointer_source=source)
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=env_ds.meta)
     pre, _ = make_pre_post_processors(cfg, dataset_stats=env_ds.meta.stats)
@@ -130,6 +166,10 @@ def test_the_pointer_learns_the_named_object_from_the_task_text(env_ds):
     wds = LeRobotDataset(env_ds.repo_id, root=env_ds.root, delta_timestamps=resolve_delta_timestamps(cfg, env_ds.meta))
     batch = pre(torch.utils.data.default_collate([wds[i] for i in range(0, len(wds), 3)]))
     batch["task"] = ["move to e0" if "0" in t else "move to e1" for t in batch["task"]]
+    if source == "prompt":  # it can only pick what the prompt shows: the named member's feature is marked there
+        env = batch["prompt.observation.environment_state"]
+        for b, g in enumerate(batch["prompt_index"].tolist()):
+            env[g, :, 0 if batch["task"][b].endswith("e0") else 1] = 3.0
     opt = torch.optim.Adam(policy.parameters(), 3e-3)
     infos = []
     for _ in range(60):

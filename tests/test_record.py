@@ -386,6 +386,48 @@ def test_action_noise_perturbs_the_executed_arm_action_and_records_the_clean_one
         make_cfg(tmp_path / "bad", action_noise=-0.1)
 
 
+class LeavingExpert(SeededFakeExpert):
+    """Reaches the goal, then walks away from it: a place that comes undone after the first success."""
+
+    def act(self, env):
+        s = env.privileged_state()
+        if np.linalg.norm(s["pos"] - s["goal"]) < 0.05:
+            self.left = True
+        if getattr(self, "left", False):
+            return np.ones(2, np.float32)
+        return super().act(env)
+
+    def reset(self, env, rng):
+        super().reset(env, rng)
+        self.lazy, self.left = False, False
+
+
+def leaving_expert_factory(env_type, task):
+    return LeavingExpert()
+
+
+def test_after_success_steps_records_what_the_expert_does_after_the_first_success(tmp_path):
+    """--after_success_steps=N: each episode goes on N steps after the env's first success (a place task's
+    release and back-off) and is kept only if it still succeeds at its last step."""
+    lengths = {}
+    for after in (0, 5):
+        root = tmp_path / f"after{after}"
+        rec.record_dataset(make_cfg(root, num_episodes=3, use_videos=False, seed=3, after_success_steps=after),
+                           expert_factory=SeededExperts())
+        lengths[after] = [int(n) for n in load(root).meta.episodes["length"]]
+    assert lengths[5] == [n + 5 for n in lengths[0]]  # the same seeds, each 5 frames longer
+
+    root = tmp_path / "leaving"
+    reports = rec.record_dataset(make_cfg(root, num_episodes=2, use_videos=False, max_attempts=4,
+                                          after_success_steps=3), expert_factory=leaving_expert_factory)
+    assert reports[0].recorded == 0 and reports[0].failures == 4  # each succeeded once, then undid it
+    reports = rec.record_dataset(make_cfg(tmp_path / "leaving0", num_episodes=2, use_videos=False),
+                                 expert_factory=leaving_expert_factory)
+    assert reports[0].recorded == 2  # ending at the first success, the same expert's episodes are kept
+    with pytest.raises(ValueError, match="--after_success_steps"):
+        make_cfg(tmp_path / "bad", after_success_steps=-1)
+
+
 def test_unpicklable_expert_factory_falls_back_to_one_worker(tmp_path, caplog):
     expert = SeededFakeExpert(tmp_path / "rollouts.txt")
     reports = rec.record_dataset(make_cfg(tmp_path / "ds", num_episodes=2, num_workers=2),

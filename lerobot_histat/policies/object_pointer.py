@@ -18,6 +18,15 @@ cross-entropy at every query step, from a decoder state that can know the task o
 training signal only; at inference the pointer reads the prompt (the task text is never an input). Probe
 results, validation seeds: ``results/icl/learnability_probe_pointer*_history4.json``.
 
+Where the pick comes from (``source``). ``"decoder"``: a linear map of the decoder state. It picks the named
+cube on pairs never trained, but not the named zone: trained on 6 of the 9 (cube, zone) pairs, the decoder
+state encodes the pair as one of six, and on a held-out pair the zone pick falls on a zone trained with that
+cube (``benchmarks/icl_grasp_diagnosis.py``: 0 of 4 held-out rollouts named the zone in most steps, 2026-12-18).
+``"prompt"`` (:class:`PromptMemberScorer`): each member is scored by one network shared by the group, from that
+member's own features in the prompt's frames (and the frame's robot state and action), max over the frames.
+Weights shared across members make the pick about what the demonstration does with an object (closes on it,
+lets go over it), whatever its colour, and the cube's and the zone's picks independent of each other.
+
 A group is objects whose features have the same layout in ``observation.environment_state`` (feature names
 differing only by the object's name: ``red_cube_pose_x`` / ``green_cube_pose_x``, ``tcp_to_red_cube_x`` /
 ``tcp_to_green_cube_x``). :func:`resolve_groups` turns the names into input indices once, from the dataset's
@@ -29,9 +38,14 @@ from __future__ import annotations
 import re
 
 import torch
+from lerobot.utils.constants import OBS_ENV_STATE
 from torch import Tensor, nn
 
-__all__ = ["ObjectPointer", "ObjectPointerError", "group_members", "resolve_groups", "task_labels"]
+__all__ = ["ObjectPointer", "ObjectPointerError", "PromptMemberScorer", "group_members", "resolve_groups",
+           "task_labels", "POINTER_SOURCES"]
+
+#: where the pointer's pick comes from (see the module docstring)
+POINTER_SOURCES = ("decoder", "prompt")
 
 
 class ObjectPointerError(ValueError):
@@ -102,6 +116,36 @@ def resolve_groups(groups: list[str], names: list[str] | None) -> list[list[list
     return resolved
 
 
+class PromptMemberScorer(nn.Module):
+    """A prompt ``{environment_state (G, M, F), context (G, M, C), is_pad (G, M)}`` -> per group, logits over
+    its members ``(G, members)``: one MLP per group scores member ``m`` at prompt frame ``t`` from ``m``'s own
+    features at ``t`` and the frame's context (robot state, action); a member's logit is its best frame's score.
+    """
+
+    def __init__(self, groups: list[list[list[int]]], context_dim: int, hidden: int = 64):
+        super().__init__()
+        for g, members in enumerate(groups):
+            self.register_buffer(f"index_{g}", torch.tensor(members, dtype=torch.long), persistent=False)
+        self.score = nn.ModuleList(
+            nn.Sequential(nn.Linear(len(members[0]) + context_dim, hidden), nn.GELU(), nn.Linear(hidden, hidden),
+                          nn.GELU(), nn.Linear(hidden, 1))
+            for members in groups)
+
+    def forward(self, env_state: Tensor, context: Tensor, is_pad: Tensor) -> list[Tensor]:
+        out = []
+        for g, score in enumerate(self.score):
+            members = env_state[..., getattr(self, f"index_{g}")]  # (G, M, members, F_g)
+            ctx = context[:, :, None].expand(-1, -1, members.shape[2], -1)
+            s = score(torch.cat([members, ctx], dim=-1)).squeeze(-1)  # (G, M, members)
+            out.append(s.masked_fill(is_pad[..., None], float("-inf")).amax(1))
+        return out
+
+
+def broadcast_logits(logits: Tensor, h: Tensor) -> Tensor:
+    """Per-sample logits ``(B, members)`` over the leading dimensions of ``h (B, ..., D)``."""
+    return logits.reshape(logits.shape[0], *[1] * (h.ndim - 2), -1).expand(*h.shape[:-1], -1)
+
+
 class ObjectPointer(nn.Module):
     """``(h (..., D), x (..., F)) -> (..., D)``: ``h`` plus a residual fusion of ``h`` with, per group, the features
     in ``x`` of the member the pointer picks (the argmax of its softmax; gradients through the softmax).
@@ -111,11 +155,17 @@ class ObjectPointer(nn.Module):
     a one-layer head), the oracle probe grasped as precisely but succeeded in 0/18 validation rollouts, with
     three in 14/18 (``results/icl/learnability_probe_pointer_ce{_hard,_deep}_history4.json``)."""
 
-    def __init__(self, d_model: int, groups: list[list[list[int]]]):
+    def __init__(self, d_model: int, groups: list[list[list[int]]], source: str = "decoder", context_dim: int = 0):
         super().__init__()
+        if source not in POINTER_SOURCES:
+            raise ValueError(f"unknown object pointer source {source!r}; valid: {', '.join(POINTER_SOURCES)}")
         for g, members in enumerate(groups):
             self.register_buffer(f"index_{g}", torch.tensor(members, dtype=torch.long), persistent=False)
-        self.logits = nn.ModuleList(nn.Linear(d_model, len(members)) for members in groups)
+        self.source = source
+        if source == "decoder":
+            self.logits = nn.ModuleList(nn.Linear(d_model, len(members)) for members in groups)
+        else:
+            self.scorer = PromptMemberScorer(groups, context_dim)
         extra, hidden = sum(len(members[0]) for members in groups), 2 * d_model
         self.fuse = nn.Sequential(nn.Linear(d_model + extra, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
                                   nn.Linear(hidden, d_model))
@@ -124,19 +174,34 @@ class ObjectPointer(nn.Module):
         nn.init.zeros_(self.fuse[-1].weight)
         nn.init.zeros_(self.fuse[-1].bias)
 
-    def group_logits(self, h: Tensor) -> list[Tensor]:
-        """Per group, the pointer's logits over its members ``(..., members)``."""
-        return [head(h) for head in self.logits]
+    def group_logits(self, h: Tensor, prompt_logits: list[Tensor] | None = None) -> list[Tensor]:
+        """Per group, the pointer's logits over its members ``(..., members)``: from the decoder states ``h``, or
+        (source ``"prompt"``) the prompt's :meth:`prompt_logits` ``(B, members)`` for every step of ``h``."""
+        if self.source == "decoder":
+            return [head(h) for head in self.logits]
+        if prompt_logits is None:
+            raise ValueError("this object pointer picks from the prompt (source 'prompt'): pass the prompt's "
+                             "logits (ICRT.pointer_logits of the prompt each sample reads)")
+        return [broadcast_logits(logits, h) for logits in prompt_logits]
 
-    def weights(self, h: Tensor) -> list[Tensor]:
+    def prompt_logits(self, prompt: dict[str, Tensor], context_keys: list[str]) -> list[Tensor] | None:
+        """Per group, logits ``(G, members)`` of a (normalised) prompt ``{environment_state, <context_keys>,
+        is_pad}``; None for source ``"decoder"`` (its pick comes from the decoder state)."""
+        if self.source == "decoder":
+            return None
+        context = torch.cat([prompt[k] for k in context_keys], dim=-1)
+        return self.scorer(prompt[OBS_ENV_STATE], context, prompt["is_pad"])
+
+    def weights(self, h: Tensor, prompt_logits: list[Tensor] | None = None) -> list[Tensor]:
         """Per group, the pointer's distribution over its members ``(..., members)``."""
-        return [logits.softmax(-1) for logits in self.group_logits(h)]
+        return [logits.softmax(-1) for logits in self.group_logits(h, prompt_logits)]
 
-    def label_loss(self, h: Tensor, labels: Tensor, valid: Tensor) -> tuple[Tensor, float]:
+    def label_loss(self, h: Tensor, labels: Tensor, valid: Tensor, prompt_logits: list[Tensor] | None = None
+                   ) -> tuple[Tensor, float]:
         """Cross-entropy of the pointer at decoder states ``h (B, N, D)`` against the task's members
         ``labels (B, n_groups)`` (-1: none), over the ``valid (B, N)`` steps; and the share pointed right."""
         losses, right, count = [], 0.0, 0
-        for g, logits in enumerate(self.group_logits(h)):
+        for g, logits in enumerate(self.group_logits(h, prompt_logits)):
             target = labels[:, g, None].expand(-1, logits.shape[1])  # (B, N)
             keep = valid & (target >= 0)
             if keep.any():
@@ -147,9 +212,9 @@ class ObjectPointer(nn.Module):
             return h.new_zeros(()), float("nan")
         return torch.stack(losses).mean(), right / count
 
-    def forward(self, h: Tensor, x: Tensor) -> Tensor:
+    def forward(self, h: Tensor, x: Tensor, prompt_logits: list[Tensor] | None = None) -> Tensor:
         picked = []
-        for g, soft in enumerate(self.weights(h)):
+        for g, soft in enumerate(self.weights(h, prompt_logits)):
             # One member exactly (straight-through: the forward value is the argmax's one-hot, the gradient the
             # softmax's): a 0.95/0.05 blend would shift a gripper offset by 5% of the distance to another cube.
             w = nn.functional.one_hot(soft.argmax(-1), soft.shape[-1]).to(soft.dtype) + soft - soft.detach()
@@ -157,10 +222,10 @@ class ObjectPointer(nn.Module):
             picked.append((w[..., None] * members).sum(-2))
         return h + self.fuse(torch.cat([h, *picked], dim=-1))
 
-    def picked(self, h: Tensor, x: Tensor) -> list[Tensor]:
+    def picked(self, h: Tensor, x: Tensor, prompt_logits: list[Tensor] | None = None) -> list[Tensor]:
         """Per group, the picked member's features ``(..., features)`` (what :meth:`forward` fuses)."""
         out = []
-        for g, w in enumerate(self.weights(h)):
+        for g, w in enumerate(self.weights(h, prompt_logits)):
             members = x[..., getattr(self, f"index_{g}")]  # (..., members, features)
             at = w.argmax(-1)[..., None, None].expand(*members.shape[:-2], 1, members.shape[-1])
             out.append(members.gather(-2, at).squeeze(-2))

@@ -13,7 +13,9 @@ action at that observation) and the task text (``env.task_description``), at the
 
 Behaviour worth knowing:
 
-* Only successful episodes are kept; failures are discarded (their seeds are still used up).
+* Only successful episodes are kept; failures are discarded (their seeds are still used up). An episode
+  ends at the env's first success, or ``--after_success_steps=N`` steps later (the expert going on: a
+  place task's release and back-off; kept only if it still succeeds then).
 * ``--num_episodes`` is the number of successful episodes wanted *per task*. Episodes already in the
   dataset count, so rerunning the same command after an interruption continues where it stopped.
 * Durability: after every saved episode the dataset is finalized (parquet footers written) and

@@ -45,6 +45,11 @@ class RecordConfig:
     #: 2017): the demonstrations then show the expert correcting small errors like a learnt policy's, states
     #: a clean expert never visits. 0 = off (the executed action is the recorded one)
     action_noise: float = 0.0
+    #: steps recorded after the env first reports success, the expert going on (a place task's release and
+    #: back-off). Why: the env's success comes the moment a placed cube is let go, so a place demonstration
+    #: that ends there shows the gripper opening in its last frame or two, too little for a policy to learn
+    #: to let go. The episode is kept only if it still succeeds at its last step. 0 = end at success
+    after_success_steps: int = 0
 
     def __post_init__(self) -> None:
         if self.num_episodes < 0:
@@ -55,6 +60,8 @@ class RecordConfig:
             raise ValueError(f"--max_attempts must be >= 0 (0 = automatic), got {self.max_attempts}")
         if self.action_noise < 0:
             raise ValueError(f"--action_noise is a standard deviation and must be >= 0, got {self.action_noise}")
+        if self.after_success_steps < 0:
+            raise ValueError(f"--after_success_steps must be >= 0 (0 = end at success), got {self.after_success_steps}")
         if self.num_workers < 0:
             raise ValueError(f"--num_workers must be >= 0 (0 = one per CPU core), got {self.num_workers}")
         if isinstance(self.extra_tasks, str):

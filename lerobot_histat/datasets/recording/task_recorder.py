@@ -113,7 +113,7 @@ class TaskRecorder:
         self.expert.reset(self.env, np.random.default_rng(seed))
         # its own stream (why: the expert's draws, and so a clean recording of this seed, stay as they were)
         noise_rng = np.random.default_rng([seed, 1])
-        success = False
+        success, succeeded_at = False, None
         for t in range(self.limit):
             action = np.asarray(self.expert.act(self.env), dtype=np.float32).reshape(self.env.action_space.shape)
             frame = ft.observation_to_frame(pad_environment_state(obs, self.cfg.env_state_pad_to), self.features)
@@ -122,7 +122,14 @@ class TaskRecorder:
             add_frame(frame)
             obs, _reward, terminated, truncated, info = self.env.step(self.executed(action, noise_rng))
             success = bool(info.get("is_success", False))
-            if success or terminated or truncated:
+            if succeeded_at is None:
+                if success:
+                    succeeded_at = t
+                elif terminated or truncated:
+                    return False, t + 1
+            # after the first success the env says terminated at every successful step: only the count
+            # (--after_success_steps) or the step limit end the episode, kept if it still succeeds
+            if succeeded_at is not None and (t - succeeded_at >= self.cfg.after_success_steps or truncated):
                 return success, t + 1
         return success, self.limit
 

@@ -18,6 +18,7 @@ from lerobot_histat.policies.config_utils import (
     invalid_config,
     sync_tokenizer_action_dim,
 )
+from lerobot_histat.policies.object_pointer import POINTER_SOURCES
 from lerobot_histat.policies.optim import FusedAdamWConfig
 from lerobot_histat.tokenizers.base import TokenizerConfig
 
@@ -96,6 +97,10 @@ class ICRTHistatConfig(PreTrainedConfig):
             to point); 0 = trained by the action loss only. 0.1: at 1.0 the pointer learnt as fast but the
             action loss lagged (CubeToZone training L1 0.48 at step 500 against 0.34 at step 400 with 0;
             results/icl/train_icrt_pointer_*_log.txt).
+        object_pointer_source: where the pick comes from: ``"decoder"`` (a linear map of the decoder state) or
+            ``"prompt"`` (each member scored from its own features in the prompt's frames by a network shared
+            across the group's members, so a held-out combination of members is picked like a trained one;
+            needs ``use_prompt``). ``policies/object_pointer.py``: the measurements behind both.
         use_prompt: False gives the BC-Transformer baseline (no prompt, same code path).
         max_prompt_steps, prompt_subsample: cap on prompt length; longer prompts are subsampled uniformly
             over the whole episode (``'uniform'``, keeps first and last frames) or cut to the first
@@ -171,6 +176,7 @@ class ICRTHistatConfig(PreTrainedConfig):
     object_pointer_groups: list[str] = field(default_factory=list)
     object_pointer_index: list[list[list[int]]] | None = None
     object_pointer_label_weight: float = 0.1
+    object_pointer_source: str = "decoder"
 
     # Prompts.
     use_prompt: bool = True
@@ -234,6 +240,12 @@ class ICRTHistatConfig(PreTrainedConfig):
                 f"a training sequence has up to 2 * (max_prompt_steps + n_query_steps) = {need} tokens but "
                 f"max_seq_len={self.max_seq_len}; raise --policy.max_seq_len or lower --policy.max_prompt_steps"
             )
+        if self.object_pointer_source not in POINTER_SOURCES:
+            _invalid(f"--policy.object_pointer_source must be one of {', '.join(POINTER_SOURCES)}, "
+                     f"got {self.object_pointer_source!r}")
+        if self.object_pointer_groups and self.object_pointer_source == "prompt" and not self.use_prompt:
+            _invalid("--policy.object_pointer_source=prompt picks from the prompt, and --policy.use_prompt=false "
+                     "gives none: use --policy.object_pointer_source=decoder for a policy without prompts")
         if self.object_pointer_label_weight < 0:
             _invalid(f"--policy.object_pointer_label_weight must be >= 0, got {self.object_pointer_label_weight}")
         check_tokenizer_options(self)

@@ -93,7 +93,11 @@ class ICRT(nn.Module):
                     "--policy.object_pointer_groups is set but the groups were never resolved to feature indices "
                     "(config.object_pointer_index); build the policy with the dataset's metadata (lerobot-train "
                     "does: ICRTHistatPolicy(config, dataset_meta=...))")
-            self.pointer = ObjectPointer(config.d_model, config.object_pointer_index)
+            # a prompt frame's context for the prompt-sourced pick: the robot's state and the action taken
+            self.pointer_context_keys = [k for k in (OBS_STATE,) if k in self.state_keys] + [ACTION]
+            context_dim = sum(config.input_features[k].shape[0] for k in self.pointer_context_keys[:-1]) + self.action_dim
+            self.pointer = ObjectPointer(config.d_model, config.object_pointer_index, config.object_pointer_source,
+                                         context_dim)
         self.head = mlp(config.d_model, config.head_hidden_dim, config.chunk_size * self.action_dim)
 
     # -- tokens --------------------------------------------------------------------------------------
@@ -152,14 +156,23 @@ class ICRT(nn.Module):
             cache, start = cache.gather(prompt_index), start[prompt_index]
         return self.decoder(query, positions(query_valid, start), query_valid, cache=cache)
 
-    def chunks(self, h: Tensor, obs: dict[str, Tensor] | None = None) -> Tensor:
+    def pointer_logits(self, prompt: dict[str, Tensor] | None) -> list[Tensor] | None:
+        """The object pointer's per-group logits ``(G, members)`` from normalised prompts (``prompt_tokens``'
+        input), for a pointer that picks from the prompt; None otherwise."""
+        if self.pointer is None or prompt is None:
+            return None
+        return self.pointer.prompt_logits(prompt, self.pointer_context_keys)
+
+    def chunks(self, h: Tensor, obs: dict[str, Tensor] | None = None,
+               pointer_logits: list[Tensor] | None = None) -> Tensor:
         """Decoder states ``(..., D)`` at observation tokens -> action chunks ``(..., chunk_size, A)``; ``obs``:
-        the (normalised) observations of those tokens, same leading shape, which the object pointer reads."""
+        the (normalised) observations of those tokens, same leading shape, which the object pointer reads;
+        ``pointer_logits``: per sample, the :meth:`pointer_logits` of its prompt (a prompt-sourced pointer)."""
         if self.pointer is not None:
             if obs is None or OBS_ENV_STATE not in obs:
                 raise ValueError("the object pointer reads observation.environment_state of each query step; "
                                  "pass the step's observations to ICRT.chunks")
-            h = self.pointer(h, obs[OBS_ENV_STATE])
+            h = self.pointer(h, obs[OBS_ENV_STATE], pointer_logits)
         return self.head(h).unflatten(-1, (self.config.chunk_size, self.action_dim))
 
 
@@ -329,10 +342,13 @@ class ICRTHistatPolicy(PreTrainedPolicy):
             p_x, p_valid, p_out = m.prompt_tokens(prompt)
             tok_outs.append((p_out, float((~prompt["is_pad"]).sum())))
             h = m(query, query_valid, p_x, p_valid, batch[PROMPT_INDEX])
+            p_logits = m.pointer_logits(prompt)
+            if p_logits is not None:
+                p_logits = [logits[batch[PROMPT_INDEX]] for logits in p_logits]
         else:
-            h = m(query, query_valid)
+            h, p_logits = m(query, query_valid), None
         h_obs = h[:, ::2]  # decoder states at the query observation tokens (B, N, D)
-        pred = m.chunks(h_obs, batch)  # (B, N, C, A)
+        pred = m.chunks(h_obs, batch, p_logits)  # (B, N, C, A)
 
         # Targets: query step i -> actions i .. i+C-1 (after the L-1 history actions).
         tgt = actions[:, L - 1 :].unfold(1, C, 1).transpose(-1, -2)  # (B, N, C, A)
@@ -349,7 +365,7 @@ class ICRTHistatPolicy(PreTrainedPolicy):
                                  "which LeRobotDataset provides); or set --policy.object_pointer_label_weight=0")
             tasks = [batch["task"]] if isinstance(batch["task"], str) else list(batch["task"])
             labels = task_labels(cfg.object_pointer_groups, tasks).to(device)
-            ce, acc = m.pointer.label_loss(h_obs, labels, q_valid)
+            ce, acc = m.pointer.label_loss(h_obs, labels, q_valid, p_logits)
             tok_loss = tok_loss + cfg.object_pointer_label_weight * ce  # tokenizer + pointer: every auxiliary loss
             info.update(pointer_ce=float(ce.detach()), pointer_acc=acc)
         info["prompt_steps"] = tok_outs[1][1] / len(prompt["is_pad"]) if cfg.use_prompt else 0.0

@@ -317,13 +317,14 @@ class PromptSource:
                 rows.append(cands[0])
         return torch.tensor(rows, dtype=torch.long)
 
-    def tokens(self, model, batch: dict[str, Any], n: int, device) -> tuple[Tensor, Tensor]:
-        """Prompt tokens ``(n, P, d_model)`` and validity ``(n, P)`` of the chosen rows (empty without prompts)."""
+    def tokens(self, model, batch: dict[str, Any], n: int, device) -> tuple[Tensor, Tensor, list[Tensor] | None]:
+        """Prompt tokens ``(n, P, d_model)`` and validity ``(n, P)`` of the chosen rows (empty without prompts),
+        and the object pointer's logits of those prompts (None unless the pointer picks from the prompt)."""
         if not self.config.use_prompt:
             return (torch.zeros(n, 0, self.config.d_model, device=device),
-                    torch.zeros(n, 0, dtype=torch.bool, device=device))
+                    torch.zeros(n, 0, dtype=torch.bool, device=device), None)
         rows = self.choose(batch, n).to(device)
         lib, _ = self.candidates(batch, device)
         prompt = {k: v.index_select(0, rows) for k, v in split_prompt(lib).items() if isinstance(v, Tensor)}
         p_x, p_valid, _ = model.prompt_tokens(prompt, with_losses=False)
-        return p_x, p_valid
+        return p_x, p_valid, model.pointer_logits(prompt)

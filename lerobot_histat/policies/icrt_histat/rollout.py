@@ -20,7 +20,8 @@ from torch import Tensor
 from lerobot_histat.policies.transformer import RolloutContext
 
 ACTION = "action"
-PromptTokens = Callable[[int, torch.device], tuple[Tensor, Tensor]]  # (batch size, device) -> tokens, valid
+# (batch size, device) -> prompt tokens, their validity, the object pointer's logits of the prompts (or None)
+PromptTokens = Callable[[int, torch.device], tuple[Tensor, Tensor, "list[Tensor] | None"]]
 
 
 def interleave(obs: Tensor, act: Tensor) -> Tensor:
@@ -81,18 +82,20 @@ class ICRTRollout:
         coeff = self.config.temporal_ensemble_coeff
         self._ensembler = ChunkEnsembler(coeff, self.config.chunk_size) if coeff is not None else None
         self._steps = 0
+        self._pointer_logits: list[Tensor] | None = None  # the object pointer's pick from this rollout's prompts
 
     def step(self, model, obs: dict[str, Tensor], prompt_tokens: PromptTokens) -> Tensor:
         """The normalised action ``(B, A)`` for the observation ``obs`` (``(B, ...)`` per key)."""
         B = next(iter(obs.values())).shape[0]
         if self.context is None:
             self.context = RolloutContext(model.decoder, self.config.n_query_steps)
-            self.context.start(*prompt_tokens(B, next(iter(obs.values())).device))
+            p_x, p_valid, self._pointer_logits = prompt_tokens(B, next(iter(obs.values())).device)
+            self.context.start(p_x, p_valid)
         elif self.context.batch_size != B:
             raise ValueError(f"batch size changed from {self.context.batch_size} to {B} mid-rollout; call reset()")
         self._pending_obs.append(obs)
         if self._steps % self.config.n_action_steps == 0:  # a new chunk every n_action_steps steps
-            chunk = model.chunks(self._flush(model)[:, -1], obs)
+            chunk = model.chunks(self._flush(model)[:, -1], obs, self._pointer_logits)
             if self._ensembler is not None:
                 self._ensembler.add(chunk)
             else:
@@ -135,5 +138,6 @@ def predict_chunk(model, config, obs: dict[str, Tensor], batch: dict[str, Any], 
     else:
         query = o_tok
     valid = torch.ones(query.shape[:2], dtype=torch.bool, device=query.device)
-    return model.chunks(model(query, valid, *prompt_tokens(query.shape[0], query.device))[:, -1],
-                        {k: v[:, -1] for k, v in obs.items()})
+    p_x, p_valid, pointer_logits = prompt_tokens(query.shape[0], query.device)
+    return model.chunks(model(query, valid, p_x, p_valid)[:, -1], {k: v[:, -1] for k, v in obs.items()},
+                        pointer_logits)
