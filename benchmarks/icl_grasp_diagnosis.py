@@ -36,8 +36,9 @@ def watch_pointer(policy) -> list[list[int]] | None:
     if pointer is None:
         return None
     picks: list[list[int]] = []
-    pointer.register_forward_hook(
-        lambda mod, inputs, _out: picks.append([int(w.reshape(-1, w.shape[-1])[-1].argmax()) for w in mod.weights(inputs[0])]))
+    pointer.register_forward_hook(  # inputs: (h, x[, prompt_logits]), as ICRT.chunks calls it
+        lambda mod, inputs, _out: picks.append([int(w.reshape(-1, w.shape[-1])[-1].argmax())
+                                                for w in mod.weights(inputs[0], *inputs[2:])]))
     return picks
 
 

@@ -25,11 +25,6 @@ BASELINES=${DEMO_ICL_BASELINES:-0}
 OUT=${DEMO_ICL_OUT:-outputs/demo_icl}
 EXTRA_TRAIN_ARGS=${DEMO_ICL_TRAIN_ARGS:-}
 POINTER=${DEMO_ICL_POINTER:-1}              # 1: the object pointer over the cubes and the zones (0: plain head)
-# Steps recorded after the env's success (the expert releases and backs off): the success comes as the cube
-# is let go, so without them a demonstration shows the gripper open in its last frame or two, and no policy
-# trained on them lets go (0/12 rollouts opened with 0, 2026-12-18).
-AFTER_SUCCESS=${DEMO_ICL_AFTER_SUCCESS_STEPS:-12}
-
 export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
 BIN=.venv/bin
@@ -41,12 +36,17 @@ done_stage() { echo "--- $1 took $((SECONDS - STAGE_T0)) s (total $((SECONDS - T
 split() { $PY -c "from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE as F; $1"; }
 
 TRAIN_TASKS=$(split "print(','.join(v.task for v in F.train))")
-POINTER_ARGS=()
+# Steps recorded after the env's success (the expert releases and backs off): the success comes as the cube
+# is let go, so without them a demonstration shows the gripper open in its last frame or two, and no policy
+# trained on them lets go (0/12 rollouts opened with 0, 2026-12-18). The family's JSON holds the default.
+AFTER_SUCCESS=${DEMO_ICL_AFTER_SUCCESS_STEPS:-$(split "print(F.after_success_steps)")}
+POINTER_ARGS=() BASELINE_POINTER_ARGS=()
 if [ "$POINTER" = 1 ]; then
-  # the pick from the prompt's frames (each member scored by the group's shared network): with the pick from
-  # the decoder state, held-out pairs got the named cube but a zone trained with that cube
-  POINTER_ARGS=("--policy.object_pointer_groups=$(split "import json; print(json.dumps(F.object_groups))")"
-                --policy.object_pointer_source=prompt)
+  # the object pointer over the cubes and the zones; icrt_histat picks from the prompt's frames (each member
+  # scored by the group's shared network: with the pick from the decoder state, held-out pairs got the named
+  # cube but a zone trained with that cube); the baselines have no prompt and pick from the decoder state
+  mapfile -t POINTER_ARGS < <(split "print('\\n'.join(F.policy_args(use_prompt=True)))")
+  mapfile -t BASELINE_POINTER_ARGS < <(split "print('\\n'.join(F.policy_args(use_prompt=False)))")
 fi
 ALL_TASKS=$(split "print(','.join(F.variants))")
 HELD_OUT=$(split "print(F.held_out[0].task)")
@@ -75,8 +75,7 @@ train() {  # train <out dir> <data root> <repo_id> [extra args]
     --dataset.repo_id="$repo" --dataset.root="$data" --policy.device="$DEVICE" --policy.push_to_hub=false \
     --wandb.enable=false --batch_size="$BATCH" --steps="$STEPS" --save_freq="$STEPS" --log_freq=100 \
     --num_workers=2 --output_dir="$dir" --job_name=demo_icl --policy.max_prompt_steps="$PROMPT_STEPS" \
-    "${POINTER_ARGS[@]}" "$@" \
-    $EXTRA_TRAIN_ARGS 2>&1 | tee "$dir.log"
+    "$@" $EXTRA_TRAIN_ARGS 2>&1 | tee "$dir.log"
 }
 
 stage "1/4 record $EPISODES demos x 6 training pairs (seeds from $TRAIN_SEED) + $PROMPT_EPISODES prompt demos x 9 pairs (seeds from $PROMPT_SEED)"
@@ -89,10 +88,11 @@ fi
 done_stage record
 
 stage "2/4 train icrt_histat on the 6 training pairs, $STEPS steps, batch $BATCH"
-train "$OUT/train_icrt" "$OUT/data/train" local/icl_train
+train "$OUT/train_icrt" "$OUT/data/train" local/icl_train "${POINTER_ARGS[@]}"
 if [ "$BASELINES" = 1 ]; then
-  train "$OUT/train_bc" "$OUT/data/train" local/icl_train --policy.use_prompt=false
-  train "$OUT/train_oracle" "$OUT/data/train_oracle" local/icl_train_oracle --policy.use_prompt=false
+  train "$OUT/train_bc" "$OUT/data/train" local/icl_train --policy.use_prompt=false "${BASELINE_POINTER_ARGS[@]}"
+  train "$OUT/train_oracle" "$OUT/data/train_oracle" local/icl_train_oracle --policy.use_prompt=false \
+    "${BASELINE_POINTER_ARGS[@]}"
 fi
 done_stage train
 

@@ -37,6 +37,23 @@ def test_plan_shares_identical_trainings_between_tables_and_keeps_seeds_apart():
         get_profile("huge")
 
 
+def test_the_in_context_family_trains_with_its_object_pointer_and_single_tasks_without():
+    """CubeToZone's runs get the family's policy options (the pointer picking from the prompt; from the decoder
+    state for the BC-Transformer, which has no prompt); PickCube's runs get none, so their ids are unchanged."""
+    from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
+
+    runs = {(r.task, r.config.name): r for r in plan(get_profile("cpu"), ["main"]) if r.train_seed == 1}
+    histat = runs[("CubeToZone", "ICRT + HiST-AT")].train_args()
+    assert "--policy.object_pointer_source=prompt" in histat
+    assert any(a.startswith("--policy.object_pointer_groups=") for a in histat)
+    bc = next(r for (task, _), r in runs.items() if task == "CubeToZone" and not r.config.uses_prompt
+              and r.config.policy_type == "icrt_histat").train_args()
+    assert "--policy.object_pointer_source=decoder" in bc
+    assert not any("object_pointer" in a for (task, _), r in runs.items() if task == "PickCube" for a in r.train_args())
+    assert CUBE_TO_ZONE.record_args == [f"--after_success_steps={CUBE_TO_ZONE.after_success_steps}"]
+    assert CUBE_TO_ZONE.after_success_steps > 0
+
+
 def test_read_eval_info_refuses_a_layout_it_does_not_know(tmp_path):
     (tmp_path / "eval_info.json").write_text(json.dumps({"overall": {"pc_success": 50.0}}))
     with pytest.raises(ValueError, match="eval_info.json layout"):

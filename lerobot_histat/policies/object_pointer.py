@@ -21,7 +21,8 @@ results, validation seeds: ``results/icl/learnability_probe_pointer*_history4.js
 Where the pick comes from (``source``). ``"decoder"``: a linear map of the decoder state. It picks the named
 cube on pairs never trained, but not the named zone: trained on 6 of the 9 (cube, zone) pairs, the decoder
 state encodes the pair as one of six, and on a held-out pair the zone pick falls on a zone trained with that
-cube (``benchmarks/icl_grasp_diagnosis.py``: 0 of 4 held-out rollouts named the zone in most steps, 2026-12-18).
+cube (``benchmarks/icl_grasp_diagnosis.py``, validation seeds: the named cube in most steps of 6 of 6 held-out
+rollouts, the named zone in 1 of 6; ``results/icl/grasp_diagnosis_icrt_pointer_held_out_picks.json``).
 ``"prompt"`` (:class:`PromptMemberScorer`): each member is scored by one network shared by the group, from that
 member's own features in the prompt's frames (and the frame's robot state and action), max over the frames.
 Weights shared across members make the pick about what the demonstration does with an object (closes on it,

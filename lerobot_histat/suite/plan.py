@@ -135,7 +135,12 @@ class Run:
         """Everything that makes this run's training (the run id hashes it)."""
         defaults = ("--policy.tokenizer.type=histat",) if self.config.policy_type == "icrt_histat" else ()
         own = self.config.args or defaults
-        return (f"--policy.type={self.config.policy_type}", *own,
+        family = ()
+        if TASKS[self.task].family and self.config.policy_type == "icrt_histat":
+            from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
+
+            family = tuple(CUBE_TO_ZONE.policy_args(use_prompt=self.config.uses_prompt))  # the object pointer
+        return (f"--policy.type={self.config.policy_type}", *own, *family,
                 *self.profile.args_for(self.config.policy_type, self.config.act_args))
 
     @property

@@ -61,6 +61,8 @@ class Suite:
             env_args = list(TASKS[task].env_args)
             if tasks:
                 env_args += [f"--env.task={tasks[0]}", f"--extra_tasks=[{','.join(tasks[1:])}]"]
+            if TASKS[task].family:  # e.g. the release after the success
+                env_args += CUBE_TO_ZONE.record_args
             cmd = [cli("lerobot-histat-record"), *env_args, f"--num_episodes={n}", f"--root={dst}",
                    f"--repo_id={repo}", f"--seed={seed}", f"--num_workers={profile.record_workers}"]
             logger.info("recording %s %s: %d episodes%s from seed %d -> %s", task, what, n,

@@ -54,6 +54,9 @@ class TaskFamily:
     train_pairs: tuple[tuple[str, str], ...]
     held_out_pairs: tuple[tuple[str, str], ...]
     seeds: dict[str, int]
+    #: steps a demonstration goes on after the env's success (``lerobot-histat-record --after_success_steps``):
+    #: the release and back-off, without which no policy learnt to let go
+    after_success_steps: int = 0
 
     @classmethod
     def from_json(cls, filename: str) -> TaskFamily:
@@ -65,6 +68,7 @@ class TaskFamily:
             # the package-wide ranges (lerobot_histat/seeds.py), under the names the family's scripts use
             seeds={"train_demos": SEEDS["demonstrations"], "prompt_demos": SEEDS["prompts"],
                    "validation": SEEDS["validation"], "test": SEEDS["test"]},
+            after_success_steps=int(spec.get("after_success_steps", 0)),
         )
         fam.check()
         return fam
@@ -104,6 +108,17 @@ class TaskFamily:
         """The policy's object pointer groups (``--policy.object_pointer_groups``): the cubes, the zones, as
         the environment-state feature names spell them."""
         return [",".join(f"{c}_cube" for c in self.cubes), ",".join(f"{z}_zone" for z in self.zones)]
+
+    @property
+    def record_args(self) -> list[str]:
+        """``lerobot-histat-record`` options the family's demonstrations are recorded with."""
+        return [f"--after_success_steps={self.after_success_steps}"] if self.after_success_steps else []
+
+    def policy_args(self, use_prompt: bool = True) -> list[str]:
+        """``icrt_histat`` options the family is trained with: the object pointer over the cubes and the zones,
+        picking from the prompt (from the decoder state for a policy without prompts: the BC baseline)."""
+        return [f"--policy.object_pointer_groups={json.dumps(self.object_groups)}",
+                f"--policy.object_pointer_source={'prompt' if use_prompt else 'decoder'}"]
 
     def variants_pairs(self) -> list[tuple[str, str]]:
         """Every (cube, zone) pair, cubes first."""
