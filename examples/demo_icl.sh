@@ -12,10 +12,12 @@ cd "$(dirname "$0")/.."
 
 EPISODES=${DEMO_ICL_EPISODES:-200}          # per training pair
 PROMPT_EPISODES=${DEMO_ICL_PROMPT_EPISODES:-5}  # per pair, all nine, other seeds
-STEPS=${DEMO_ICL_STEPS:-5000}
-# Prompt frames, evenly spaced over the demonstration (first and last kept); 48 = the policy default, which
-# holds a whole CubeToZone demonstration (about 47 steps). 16 costs about half per training step.
-PROMPT_STEPS=${DEMO_ICL_PROMPT_STEPS:-48}
+# 3000 steps with 16 prompt frames (evenly spaced over the demonstration, first and last kept): 17 min of
+# training here, what fits the demo in 45 minutes. Chosen on validation seeds against the first recipe,
+# 5000 steps with 48 (a whole demonstration, 38 min): right prompt 50/54 trained and 49/51 held-out pairs
+# (results/icl/table_validation_demo3000.md); both recipes' test-seed tables are in the README.
+STEPS=${DEMO_ICL_STEPS:-3000}
+PROMPT_STEPS=${DEMO_ICL_PROMPT_STEPS:-16}
 BATCH=${DEMO_ICL_BATCH:-16}
 EVAL_EPISODES=${DEMO_ICL_EVAL_EPISODES:-50}  # per table cell
 SEEDS=${DEMO_ICL_SEEDS:-test}               # test | validation (choose settings on validation)
@@ -33,29 +35,42 @@ mkdir -p "$OUT"
 T0=$SECONDS
 stage() { echo; echo "=== [$(date +%H:%M:%S)] $* ==="; STAGE_T0=$SECONDS; }
 done_stage() { echo "--- $1 took $((SECONDS - STAGE_T0)) s (total $((SECONDS - T0)) s)"; }
-split() { $PY -c "from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE as F; $1"; }
+# The family's split, seeds and options, read in one Python start (each costs about 7 s here: the package
+# imports torch and LeRobot). The family's JSON holds them: lerobot_histat/envs/families/cube_to_zone.json.
+# AFTER_SUCCESS: steps recorded after the env's success (the expert releases and backs off); the success
+# comes as the cube is let go, so without them a demonstration shows the gripper open in its last frame or
+# two, and no policy trained on them lets go (0/12 rollouts opened with 0, 2026-12-18).
+# POINTER_ARGS: the object pointer over the cubes and the zones; icrt_histat picks from the prompt's frames
+# (each member scored by the group's shared network: picked from the decoder state, held-out pairs got the
+# named cube but a zone trained with that cube); the baselines have no prompt and pick from the decoder state.
+FAMILY_VARS=$(SEEDS="$SEEDS" POINTER="$POINTER" $PY - <<'PY'
+import os, shlex
+from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE as F
 
-TRAIN_TASKS=$(split "print(','.join(v.task for v in F.train))")
-# Steps recorded after the env's success (the expert releases and backs off): the success comes as the cube
-# is let go, so without them a demonstration shows the gripper open in its last frame or two, and no policy
-# trained on them lets go (0/12 rollouts opened with 0, 2026-12-18). The family's JSON holds the default.
-AFTER_SUCCESS=${DEMO_ICL_AFTER_SUCCESS_STEPS:-$(split "print(F.after_success_steps)")}
-POINTER_ARGS=() BASELINE_POINTER_ARGS=()
-if [ "$POINTER" = 1 ]; then
-  # the object pointer over the cubes and the zones; icrt_histat picks from the prompt's frames (each member
-  # scored by the group's shared network: with the pick from the decoder state, held-out pairs got the named
-  # cube but a zone trained with that cube); the baselines have no prompt and pick from the decoder state
-  mapfile -t POINTER_ARGS < <(split "print('\\n'.join(F.policy_args(use_prompt=True)))")
-  mapfile -t BASELINE_POINTER_ARGS < <(split "print('\\n'.join(F.policy_args(use_prompt=False)))")
-fi
-ALL_TASKS=$(split "print(','.join(F.variants))")
-HELD_OUT=$(split "print(F.held_out[0].task)")
-HELD_OUT_TEXT=$(split "print(F.held_out[0].description)")
-TRAIN_SEED=$(split "print(F.seeds['train_demos'])")
-PROMPT_SEED=$(split "print(F.seeds['prompt_demos'])")
-EVAL_SEED=$(split "print(F.seeds['$SEEDS'] + 50000)")
+def sh(name, value):
+    print(f"{name}={shlex.quote(str(value))}")
+
+def sh_array(name, values):
+    print(f"{name}=({' '.join(shlex.quote(v) for v in values)})")
+
+pointer = os.environ["POINTER"] == "1"
+sh("TRAIN_TASKS", ",".join(v.task for v in F.train))
+sh("HELD_OUT_TASKS", ",".join(v.task for v in F.held_out))
+sh("ALL_TASKS", ",".join(F.variants))
+sh("HELD_OUT", F.held_out[0].task)
+sh("HELD_OUT_TEXT", F.held_out[0].description)
+sh("TRAIN_SEED", F.seeds["train_demos"])
+sh("PROMPT_SEED", F.seeds["prompt_demos"])
+sh("EVAL_SEED", F.seeds[os.environ["SEEDS"]] + 50000)
+sh("FAMILY_AFTER_SUCCESS", F.after_success_steps)
+sh_array("POINTER_ARGS", F.policy_args(use_prompt=True) if pointer else [])
+sh_array("BASELINE_POINTER_ARGS", F.policy_args(use_prompt=False) if pointer else [])
+PY
+)
+eval "$FAMILY_VARS"
+AFTER_SUCCESS=${DEMO_ICL_AFTER_SUCCESS_STEPS:-$FAMILY_AFTER_SUCCESS}
 echo "training pairs: $TRAIN_TASKS"
-echo "held-out pairs: $(split "print(','.join(v.task for v in F.held_out))")"
+echo "held-out pairs: $HELD_OUT_TASKS"
 
 record() {  # record <root> <repo_id> <episodes> <seed> <tasks> [extra args]
   local root=$1 repo=$2 n=$3 seed=$4 tasks=$5; shift 5
