@@ -12,6 +12,7 @@ import hashlib
 import json
 from dataclasses import dataclass
 
+from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
 from lerobot_histat.suite.profiles import Profile
 from lerobot_histat.tokenizers.histat import HiSTATConfig
 
@@ -137,8 +138,6 @@ class Run:
         own = self.config.args or defaults
         family = ()
         if TASKS[self.task].family and self.config.policy_type == "icrt_histat":
-            from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
-
             family = tuple(CUBE_TO_ZONE.policy_args(use_prompt=self.config.uses_prompt))  # the object pointer
         return (f"--policy.type={self.config.policy_type}", *own, *family,
                 *self.profile.args_for(self.config.policy_type, self.config.act_args))
