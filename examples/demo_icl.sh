@@ -12,12 +12,12 @@ cd "$(dirname "$0")/.."
 
 EPISODES=${DEMO_ICL_EPISODES:-200}          # per training pair
 PROMPT_EPISODES=${DEMO_ICL_PROMPT_EPISODES:-5}  # per pair, all nine, other seeds
-# 3000 steps with 16 prompt frames (evenly spaced over the demonstration, first and last kept): 17 min of
+# 3000 steps with 16 prompt frames (the family's max_prompt_steps, cube_to_zone.json; evenly spaced over
+# the demonstration, first and last kept): 17 min of
 # training here, what fits the demo in 45 minutes. Chosen on validation seeds against the first recipe,
 # 5000 steps with 48 (a whole demonstration, 38 min): right prompt 50/54 trained and 49/51 held-out pairs
 # (results/icl/table_validation_demo3000.md); both recipes' test-seed tables are in the README.
 STEPS=${DEMO_ICL_STEPS:-3000}
-PROMPT_STEPS=${DEMO_ICL_PROMPT_STEPS:-16}
 BATCH=${DEMO_ICL_BATCH:-16}
 EVAL_EPISODES=${DEMO_ICL_EVAL_EPISODES:-50}  # per table cell
 SEEDS=${DEMO_ICL_SEEDS:-test}               # test | validation (choose settings on validation)
@@ -63,12 +63,14 @@ sh("TRAIN_SEED", F.seeds["train_demos"])
 sh("PROMPT_SEED", F.seeds["prompt_demos"])
 sh("EVAL_SEED", F.seeds[os.environ["SEEDS"]] + 50000)
 sh("FAMILY_AFTER_SUCCESS", F.after_success_steps)
+sh("FAMILY_PROMPT_STEPS", F.max_prompt_steps)
 sh_array("POINTER_ARGS", F.policy_args(use_prompt=True) if pointer else [])
 sh_array("BASELINE_POINTER_ARGS", F.policy_args(use_prompt=False) if pointer else [])
 PY
 )
 eval "$FAMILY_VARS"
 AFTER_SUCCESS=${DEMO_ICL_AFTER_SUCCESS_STEPS:-$FAMILY_AFTER_SUCCESS}
+PROMPT_STEPS=${DEMO_ICL_PROMPT_STEPS:-$FAMILY_PROMPT_STEPS}
 echo "training pairs: $TRAIN_TASKS"
 echo "held-out pairs: $HELD_OUT_TASKS"
 

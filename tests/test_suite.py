@@ -5,6 +5,7 @@ keeps a finished run and restarts an interrupted one from nothing."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -50,6 +51,10 @@ def test_the_in_context_family_trains_with_its_object_pointer_and_single_tasks_w
               and r.config.policy_type == "icrt_histat").train_args()
     assert "--policy.object_pointer_source=decoder" in bc
     assert not any("object_pointer" in a for (task, _), r in runs.items() if task == "PickCube" for a in r.train_args())
+    # the family's recipe: its prompt frames for prompted runs (the BC-Transformer reads none) and its own steps
+    assert f"--policy.max_prompt_steps={CUBE_TO_ZONE.max_prompt_steps}" in histat and CUBE_TO_ZONE.max_prompt_steps > 0
+    assert not any("max_prompt_steps" in a for a in bc)
+    assert runs[("CubeToZone", "ICRT + HiST-AT")].steps == 3000 and runs[("PickCube", "ICRT + HiST-AT")].steps == 1500
     assert CUBE_TO_ZONE.record_args == [f"--after_success_steps={CUBE_TO_ZONE.after_success_steps}"]
     assert CUBE_TO_ZONE.after_success_steps > 0
 
@@ -62,11 +67,14 @@ def test_read_eval_info_refuses_a_layout_it_does_not_know(tmp_path):
         read_eval_info(tmp_path / "missing")
 
 
+def _suite_cmd(tmp_path: Path, only: str) -> list[str]:
+    return [str(Path(sys.executable).parent / "lerobot-histat-suite"), "--profile", "tiny",
+            "--tables", "main,smoothness,runtime", "--tasks", "PickCube", "--only", only,
+            "--work_dir", str(tmp_path / "work"), "--results_dir", str(tmp_path / "results")]
+
+
 def _suite(tmp_path: Path, only: str) -> subprocess.CompletedProcess:
-    cmd = [str(Path(sys.executable).parent / "lerobot-histat-suite"), "--profile", "tiny",
-           "--tables", "main,smoothness,runtime", "--tasks", "PickCube", "--only", only,
-           "--work_dir", str(tmp_path / "work"), "--results_dir", str(tmp_path / "results")]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    return subprocess.run(_suite_cmd(tmp_path, only), capture_output=True, text=True, timeout=900)
 
 
 @pytest.mark.timeout(900)
@@ -121,6 +129,15 @@ def test_tiny_profile_records_trains_evaluates_resumes_and_writes_tables(tmp_pat
     runtime = next(r for r in rows if r.get("table") == "runtime" and r["tokenizer"] == "histat")
     assert [s for s, _ in runtime["validation_curve"]] == [2, 4] and runtime["steps_to_fixed_l1"] is None
     assert "not measured: the other tokenizer has none" in md  # LipVQ-VAE was not run here
+
+    # The smoothness was stored in the run's JSON while its checkpoint was there: a checkout without the
+    # checkpoints (they stay out of git) writes the same table from the JSONs alone.
+    assert json.loads(histat_json.read_text())["smoothness"]["n_latents"] > 0
+    shutil.rmtree(tmp_path / "work" / "runs")
+    report = subprocess.run([*_suite_cmd(tmp_path, "icrt_histat-histat"), "--report_only"], capture_output=True,
+                            text=True, timeout=600)
+    assert report.returncode == 0, report.stdout[-3000:] + report.stderr[-3000:]
+    assert hist_row in (tmp_path / "results" / "tables.md").read_text().splitlines()
 
 
 def test_steps_to_a_fixed_validation_loss_uses_the_loss_both_tokenizers_reach():

@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             cols = ", ".join(f"{k} {v['successes']}/{v['episodes']}" for k, v in res["columns"].items())
             logger.info("%s done in %.0f s: %s", run.run_id, time.perf_counter() - t0, cols)
-    md = write_report(tables, runs, suite.results, profile, lambda task: suite.data(task, profile),
+    md = write_report(tables, runs, suite.results, profile, suite.smoothness,
                       header=f"Machine: {machine_line()}. Command: `lerobot-histat-suite {' '.join(sys.argv[1:] if argv is None else argv)}`.")
     print(f"tables: {md}")
     if failures:

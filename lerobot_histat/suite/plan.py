@@ -138,9 +138,22 @@ class Run:
         own = self.config.args or defaults
         family = ()
         if TASKS[self.task].family and self.config.policy_type == "icrt_histat":
-            family = tuple(CUBE_TO_ZONE.policy_args(use_prompt=self.config.uses_prompt))  # the object pointer
+            # the object pointer, and the prompt frames the family's recipe reads
+            family = (*CUBE_TO_ZONE.policy_args(use_prompt=self.config.uses_prompt),
+                      *([f"--policy.max_prompt_steps={CUBE_TO_ZONE.max_prompt_steps}"]
+                        if self.config.uses_prompt and CUBE_TO_ZONE.max_prompt_steps else ()))
         return (f"--policy.type={self.config.policy_type}", *own, *family,
                 *self.profile.args_for(self.config.policy_type, self.config.act_args))
+
+    @property
+    def scores_smoothness(self) -> bool:
+        """Runs whose trained tokenizer the smoothness table (Table IX) scores: tokenizer policies on a single
+        task (the table reads the main table's runs; the others are scored too, it costs seconds)."""
+        return self.config.policy_type in ("icrt_histat", "act_histat") and not TASKS[self.task].family
+
+    @property
+    def steps(self) -> int:
+        return self.profile.steps_for(self.task)
 
     @property
     def measures_convergence(self) -> bool:
@@ -153,7 +166,7 @@ class Run:
     def training_id(self) -> str:
         """What the training is (task, options, seed, budget): runs with the same one train identically."""
         key = json.dumps([self.task, self.train_args(), self.train_seed, self.profile.name, self.profile.demos,
-                          self.profile.steps, self.profile.batch_size])
+                          self.steps, self.profile.batch_size])
         # not the row label: two tables naming the same training differently share the run
         tok = next((a.split("=", 1)[1] for a in self.train_args() if a.startswith("--policy.tokenizer.type=")), "")
         kind = f"{self.config.policy_type}-{tok}" if tok else self.config.policy_type

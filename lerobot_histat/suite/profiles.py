@@ -37,6 +37,11 @@ class Profile:
     val_every: int = 0
     #: batches of ``batch_size`` frames each checkpoint is scored on
     val_batches: int = 8
+    #: training steps of a task that needs its own budget (every configuration of that task gets it)
+    task_steps: dict[str, int] | None = None
+
+    def steps_for(self, task: str) -> int:
+        return (self.task_steps or {}).get(task, self.steps)
 
     def args_for(self, policy_type: str, act_args: tuple[str, ...] | None = None) -> tuple[str, ...]:
         """Options the profile adds to a run of ``policy_type``; ``act_args`` (an ACT search point) replaces
@@ -63,7 +68,10 @@ PROFILES: dict[str, Profile] = {
     "cpu": Profile(name="cpu", demos=200, steps=1500, batch_size=16, eval_episodes=50, eval_batch_size=10,
                    train_seeds=(1, 2, 3), act_args=("--policy.chunk_size=30", "--policy.n_action_steps=1",
                                                     "--policy.temporal_ensemble_coeff=0.01"),
-                   val_demos=20, val_every=250),
+                   val_demos=20, val_every=250,
+                   # the in-context family's recipe (make demo-icl), frozen on validation seeds before any
+                   # suite run: 3000 steps with 16 prompt frames, ICRT + HiST-AT 50/54 and 49/51 there
+                   task_steps={"CubeToZone": 3000}),
     "gpu": Profile(name="gpu", demos=1000, steps=30_000, batch_size=64, eval_episodes=50, eval_batch_size=25,
                    train_seeds=(1, 2, 3), device="cuda", num_workers=8,
                    act_args=("--policy.chunk_size=30", "--policy.n_action_steps=1",

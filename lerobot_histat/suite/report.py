@@ -52,8 +52,11 @@ def success_table(name: str, all_runs: list[Run], results: dict, profile) -> tup
     title, configs, tasks = TABLES[name]
     heads = [(t, col) for t in tasks for col in columns_of(t)]
     episodes, seeds = table_seeds(name, profile)
-    lines = [f"## {title}", "", f"Profile `{profile.name}`: {profile.demos} demonstrations per task, {profile.steps} "
-             f"steps x batch {profile.batch_size}, {profile.eval_episodes} {episodes} episodes per seed and column, "
+    own = ", ".join(f"{t} {profile.steps_for(t)}" for t in tasks if profile.steps_for(t) != profile.steps)
+    steps = f"{profile.steps} ({own})" if own else f"{profile.steps}"
+    lines = [f"## {title}", "", f"Profile `{profile.name}`: {profile.demos} demonstrations per task (per training "
+             f"pair for the in-context family), {steps} steps x batch {profile.batch_size}, {profile.eval_episodes} "
+             f"{episodes} episodes per seed and column, "
              f"training seeds {list(seeds)}. Cell: success over all finished seeds' {episodes} episodes "
              "(95% Wilson interval) [per-seed %].", "",
              "| configuration | " + " | ".join(f"{t} {c}" if c != "task" else t for t, c in heads) + " |",
@@ -77,12 +80,10 @@ def finished_main_runs(all_runs: list[Run], results: dict, tok: str, task: str) 
             and r.config.args == (f"--policy.tokenizer.type={tok}",) and r.run_id in results]
 
 
-def smoothness_table(all_runs: list[Run], results: dict, data_for) -> tuple[str, list[dict]]:
+def smoothness_table(all_runs: list[Run], results: dict, score_of) -> tuple[str, list[dict]]:
     """Both smoothness forms of the trained tokenizers of the main table's PickCube runs (500 actions of
-    the task's demonstrations, normalised as the policy does), next to the paper's Table IX."""
-    from lerobot_histat.metrics.smoothness import normalised_dataset_actions, score_tokenizer
-    from lerobot_histat.tokenizers.checkpoint import load_policy_tokenizer
-
+    the task's demonstrations, normalised as the policy does), next to the paper's Table IX. ``score_of(run)``
+    gives a run's scores (stored in its JSON when it finished) or None when they cannot be had."""
     lines = ["## Latent smoothness of the trained tokenizers (Table IX)", "",
              "500 consecutive demonstration actions of the task (episodes never bridged) through each trained "
              "policy's tokenizer. *ours*: least-energy score normalised by the trajectory's spread "
@@ -91,27 +92,27 @@ def smoothness_table(all_runs: list[Run], results: dict, data_for) -> tuple[str,
              "and FAST are the embeddings the policy's loss trained. The paper's values are on RoboCasa.", "",
              "| tokenizer | task | ours | LipVQ-VAE form | distinct latents / scored | paper | seeds |",
              "|---|---|---:|---:|---:|---:|---:|"]
-    rows, data_cache = [], {}
+    rows = []
     for tok in TOKENIZER_LABELS:
         for task in TABLES["main"][2]:
             if TASKS[task].family:
                 continue
             runs = finished_main_runs(all_runs, results, tok, task)
-            if not runs:
-                lines.append(f"| {TOKENIZER_LABELS[tok]} | {task} | not run | not run | | "
-                             f"{PAPER_SMOOTHNESS[tok]} | 0 |")
+            scored = [(r, s) for r in runs if (s := score_of(r)) is not None]
+            if not scored:
+                what = "not run" if not runs else "not scored"
+                lines.append(f"| {TOKENIZER_LABELS[tok]} | {task} | {what} | {what} | | {PAPER_SMOOTHNESS[tok]} | "
+                             f"0{f' ({len(runs)} without scores or checkpoint)' if runs else ''} |")
                 continue
-            if task not in data_cache:
-                d = data_for(task)
-                data_cache[task] = normalised_dataset_actions(d["root"], d["repo_id"])
-            scores = [score_tokenizer(load_policy_tokenizer(results[r.run_id]["checkpoint"])[0], data_cache[task])
-                      for r in runs]
+            scores = [s for _, s in scored]
             mean = {k: sum(s[k] for s in scores) / len(scores) for k in ("least_energy", "lipvq")}
             distinct = f"{scores[0]['distinct_latents']} / {scores[0]['n_latents']}"
+            missing = len(runs) - len(scored)
             lines.append(f"| {TOKENIZER_LABELS[tok]} | {task} | {mean['least_energy']:.3f} | {mean['lipvq']:.4g} | "
-                         f"{distinct} | {PAPER_SMOOTHNESS[tok]} | {len(runs)} |")
+                         f"{distinct} | {PAPER_SMOOTHNESS[tok]} | {len(scored)}"
+                         f"{f' ({missing} without scores or checkpoint)' if missing else ''} |")
             rows.append({"table": "smoothness", "tokenizer": tok, "task": task, **mean, "per_seed": scores,
-                         "paper": PAPER_SMOOTHNESS[tok]})
+                         "run_ids": [r.run_id for r, _ in scored], "paper": PAPER_SMOOTHNESS[tok]})
     return "\n".join(lines) + "\n", rows
 
 
@@ -203,7 +204,7 @@ def plot(rows: list[dict], path: Path) -> Path | None:
     return path
 
 
-def write_report(tables: list[str], all_runs: list[Run], results_dir: Path, profile, data_for,
+def write_report(tables: list[str], all_runs: list[Run], results_dir: Path, profile, score_of,
                  header: str = "") -> Path:
     results = load_results(Path(results_dir) / "runs")
     mine = [results[r.run_id] for r in all_runs if r.run_id in results]
@@ -217,7 +218,7 @@ def write_report(tables: list[str], all_runs: list[Run], results_dir: Path, prof
         if name in TABLES:
             md, r = success_table(name, all_runs, results, profile)
         elif name == "smoothness":
-            md, r = smoothness_table(all_runs, results, data_for)
+            md, r = smoothness_table(all_runs, results, score_of)
         elif name == "runtime":
             md, r = runtime_table(all_runs, results)
         else:

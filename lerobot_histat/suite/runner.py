@@ -38,6 +38,7 @@ class Suite:
         self.work = Path(work_dir)
         self.results = Path(results_dir)
         self.runs_dir = self.results / "runs"
+        self._actions: dict[str, dict] = {}  # task -> its normalised demonstration actions (smoothness)
 
     # -- data ----------------------------------------------------------------------------------------
     def data(self, task: str, profile) -> dict[str, Path | str]:
@@ -96,12 +97,12 @@ class Suite:
             return result
         train_cmd = [cli("lerobot-train"), *run.train_args(), f"--dataset.repo_id={data['repo_id']}",
                      f"--dataset.root={data['root']}", f"--policy.device={p.device}", "--policy.push_to_hub=false",
-                     "--wandb.enable=false", f"--batch_size={p.batch_size}", f"--steps={p.steps}",
-                     f"--save_freq={p.val_every if run.measures_convergence else p.steps}",
-                     f"--log_freq={max(1, min(100, p.steps))}",
+                     "--wandb.enable=false", f"--batch_size={p.batch_size}", f"--steps={run.steps}",
+                     f"--save_freq={p.val_every if run.measures_convergence else run.steps}",
+                     f"--log_freq={max(1, min(100, run.steps))}",
                      f"--num_workers={p.num_workers}", f"--output_dir={work / 'train'}", f"--seed={run.train_seed}",
                      f"--job_name=suite_{run.run_id}"]
-        logger.info("%s: lerobot-train, %d steps", run.run_id, p.steps)
+        logger.info("%s: lerobot-train, %d steps", run.run_id, run.steps)
         train_s = run_logged(train_cmd, work / "train.log")
         ckpt = last_checkpoint(work / "train")
         if ckpt is None:
@@ -113,12 +114,38 @@ class Suite:
             "tokenizer": run.config.tokenizer, "task": run.task, "train_seed": run.train_seed,
             "eval_seeds": run.eval_seeds,
             "profile": asdict(p), "train_command": train_cmd, "train_wall_s": train_s,
-            "train_s_per_1000_steps": 1000 * train_s / p.steps, "checkpoint": str(ckpt), "columns": evals,
+            "train_steps": run.steps, "train_s_per_1000_steps": 1000 * train_s / run.steps, "checkpoint": str(ckpt), "columns": evals,
             **({"validation_curve": curve} if curve is not None else {}),
             "finished_utc": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
         }
         _write_json(done, result)
+        if run.scores_smoothness:  # now, while the checkpoint is here: the report reads it from the JSON
+            result["smoothness"] = self.smoothness(run)
         return result
+
+    def smoothness(self, run: Run) -> dict | None:
+        """Both smoothness forms of a finished run's trained tokenizer (Table IX) on 500 of the task's
+        demonstration actions, stored in its run JSON the first time so that the report never needs the
+        checkpoint again (checkpoints stay out of git). None when the JSON has none and the checkpoint is gone."""
+        path = self.result_path(run)
+        result = json.loads(path.read_text())
+        if "smoothness" in result:
+            return result["smoothness"]
+        ckpt = Path(result["checkpoint"])
+        if not ckpt.is_dir():
+            logger.warning("%s: no smoothness in its JSON and its checkpoint %s is gone; rerun it (delete %s) "
+                           "to score it", run.run_id, ckpt, path)
+            return None
+        from lerobot_histat.metrics.smoothness import normalised_dataset_actions, score_tokenizer
+        from lerobot_histat.tokenizers.checkpoint import load_policy_tokenizer
+
+        if run.task not in self._actions:
+            data = self.data(run.task, run.profile)
+            self._actions[run.task] = normalised_dataset_actions(data["root"], data["repo_id"])
+        scores = score_tokenizer(load_policy_tokenizer(ckpt)[0], self._actions[run.task])
+        result["smoothness"] = {**scores, "scored_utc": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
+        _write_json(path, result)
+        return result["smoothness"]
 
     def _finished_twin(self, run: Run) -> dict | None:
         """The result of a finished run that trained exactly as ``run`` does and whose checkpoint is still

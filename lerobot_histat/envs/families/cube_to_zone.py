@@ -57,6 +57,9 @@ class TaskFamily:
     #: steps a demonstration goes on after the env's success (``lerobot-histat-record --after_success_steps``):
     #: the release and back-off, without which no policy learnt to let go
     after_success_steps: int = 0
+    #: prompt frames the policy reads (``--policy.max_prompt_steps``), chosen on validation seeds with the
+    #: demo's 3000 steps (``results/icl/table_validation_demo3000.md``); 0 = the policy's default
+    max_prompt_steps: int = 0
 
     @classmethod
     def from_json(cls, filename: str) -> TaskFamily:
@@ -69,6 +72,7 @@ class TaskFamily:
             seeds={"train_demos": SEEDS["demonstrations"], "prompt_demos": SEEDS["prompts"],
                    "validation": SEEDS["validation"], "test": SEEDS["test"]},
             after_success_steps=int(spec.get("after_success_steps", 0)),
+            max_prompt_steps=int(spec.get("max_prompt_steps", 0)),
         )
         fam.check()
         return fam
