@@ -54,8 +54,9 @@ def success_table(name: str, all_runs: list[Run], results: dict, profile) -> tup
     episodes, seeds = table_seeds(name, profile)
     own = ", ".join(f"{t} {profile.steps_for(t)}" for t in tasks if profile.steps_for(t) != profile.steps)
     steps = f"{profile.steps} ({own})" if own else f"{profile.steps}"
-    lines = [f"## {title}", "", f"Profile `{profile.name}`: {profile.demos} demonstrations per task (per training "
-             f"pair for the in-context family), {steps} steps x batch {profile.batch_size}, {profile.eval_episodes} "
+    per_pair = " (per training pair for the in-context family)" if any(TASKS[t].family for t in tasks) else ""
+    lines = [f"## {title}", "", f"Profile `{profile.name}`: {profile.demos} demonstrations per task{per_pair}, "
+             f"{steps} steps x batch {profile.batch_size}, {profile.eval_episodes} "
              f"{episodes} episodes per seed and column, "
              f"training seeds {list(seeds)}. Cell: success over all finished seeds' {episodes} episodes "
              "(95% Wilson interval) [per-seed %].", "",
