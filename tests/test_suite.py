@@ -126,6 +126,8 @@ def test_tiny_profile_records_trains_evaluates_resumes_and_writes_tables(tmp_pat
     assert "not run" not in hist_row  # its smoothness was computed from the trained checkpoint
     assert (tmp_path / "results" / "success.png").stat().st_size > 1000
     rows = json.loads((tmp_path / "results" / "tables.json").read_text())
+    # the main table reports test seeds; its rows (and the plot's panel titles) say so
+    assert {r["seed_range"] for r in rows if r.get("table") == "main"} == {"test"}
     runtime = next(r for r in rows if r.get("table") == "runtime" and r["tokenizer"] == "histat")
     assert [s for s, _ in runtime["validation_curve"]] == [2, 4] and runtime["steps_to_fixed_l1"] is None
     assert "not measured: the other tokenizer has none" in md  # LipVQ-VAE was not run here

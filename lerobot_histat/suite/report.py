@@ -70,7 +70,8 @@ def success_table(name: str, all_runs: list[Run], results: dict, profile) -> tup
                     and r.config.act_args == config.act_args and r.task == task and r.eval_seeds == episodes]
             c = cell(runs, results, col)
             cells.append(_fmt(c))
-            rows.append({"table": name, "configuration": config.name, "task": task, "column": col, **(c or {})})
+            rows.append({"table": name, "configuration": config.name, "task": task, "column": col,
+                         "seed_range": episodes, **(c or {})})
         lines.append(f"| {config.name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n", rows
 
@@ -183,12 +184,12 @@ def plot(rows: list[dict], path: Path) -> Path | None:
     panels: dict[tuple, list[dict]] = {}
     for r in rows:
         if "rate" in r:
-            panels.setdefault((r["table"], r["task"], r["column"]), []).append(r)
+            panels.setdefault((r["table"], r["task"], r["column"], r["seed_range"]), []).append(r)
     if not panels:
         return None
     fig, axes = plt.subplots(len(panels), 1, figsize=(7, 0.45 * sum(len(v) for v in panels.values()) + 1.2 * len(panels)),
                              squeeze=False)
-    for ax, ((table, task, col), rs) in zip(axes[:, 0], panels.items()):
+    for ax, ((table, task, col, seed_range), rs) in zip(axes[:, 0], panels.items()):
         y = range(len(rs))
         rates = [100 * r["rate"] for r in rs]
         err = [[100 * (r["rate"] - r["wilson95"][0]) for r in rs], [100 * (r["wilson95"][1] - r["rate"]) for r in rs]]
@@ -196,8 +197,10 @@ def plot(rows: list[dict], path: Path) -> Path | None:
         ax.set_yticks(list(y), [r["configuration"] for r in rs])
         ax.set_xlim(0, 100)
         ax.invert_yaxis()
-        ax.set_title(f"{table}: {task}" + ("" if col == "task" else f" ({col})"), fontsize=9)
-    axes[-1, 0].set_xlabel("test success % (95% Wilson interval)")
+        # the act_search table chooses settings, so its episodes are validation seeds; the others, test seeds
+        ax.set_title(f"{table}: {task}" + ("" if col == "task" else f" ({col})") + f", {seed_range} seeds",
+                     fontsize=9)
+    axes[-1, 0].set_xlabel("success % (95% Wilson interval)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
