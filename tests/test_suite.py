@@ -122,6 +122,7 @@ def test_tiny_profile_records_trains_evaluates_resumes_and_writes_tables(tmp_pat
     md = (tmp_path / "results" / "tables.md").read_text()
     assert "| ICRT + HiST-AT | " in md and "| LeRobot ACT | " in md
     assert "| ICRT + MLP | not run |" in md
+    assert "- PickCube: 0 of 1 pairs differ at 0.05 after Holm: none; closest of the rest: ICRT + HiST-AT" in md
     hist_row = next(ln for ln in md.splitlines() if ln.startswith("| HiST-AT | PickCube |") and "0.11" in ln)
     assert "not run" not in hist_row  # its smoothness was computed from the trained checkpoint
     assert (tmp_path / "results" / "success.png").stat().st_size > 1000
@@ -153,6 +154,24 @@ def test_steps_to_a_fixed_validation_loss_uses_the_loss_both_tokenizers_reach():
     threshold = max(h[-1][1], lv[-1][1])
     assert threshold == 0.35 and steps_to(h, threshold) == 250 and steps_to(lv, threshold) == 500
     assert mean_curve([{}]) == [] and steps_to(h, 0.1) is None
+
+
+def test_pairwise_differences_are_holm_corrected_per_column_and_skip_cells_not_run():
+    from lerobot_histat.suite.report import pairwise_differences
+
+    def row(name, k, n=50, column="task"):
+        return {"configuration": name, "task": "PickCube", "column": column, "successes": k, "episodes": n}
+
+    # each of the three pairs against D has p = 0.027: below 0.05 alone, not after Holm over six pairs
+    near = pairwise_differences([row("A", 50), row("B", 50), row("C", 50), row("D", 44), {"configuration": "E",
+                                 "task": "PickCube", "column": "task"}])
+    assert "- PickCube: 0 of 6 pairs differ at 0.05 after Holm: none; closest of the rest: A 50/50 vs D 44/50" in near
+    # a configuration that never succeeds differs from one that always does, column by column
+    far = pairwise_differences([row("A", 50, column="trained pairs"), row("Z", 0, column="trained pairs"),
+                                row("A", 25, column="held-out pairs"), row("Z", 24, column="held-out pairs")])
+    assert "- PickCube trained pairs: 1 of 1 pairs differ at 0.05 after Holm: A vs Z (p = 2e-29)." in far
+    assert "- PickCube held-out pairs: 0 of 1 pairs differ" in far
+    assert pairwise_differences([{"configuration": "E", "task": "PickCube", "column": "task"}]) == ""
 
 
 def test_seed_ranges_are_disjoint_and_refuse_to_spill():

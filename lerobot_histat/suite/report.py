@@ -76,6 +76,49 @@ def success_table(name: str, all_runs: list[Run], results: dict, profile) -> tup
     return "\n".join(lines) + "\n", rows
 
 
+def pairwise_differences(rows: list[dict], alpha: float = 0.05) -> str:
+    """Which configurations of a success table differ: Fisher's exact test on each pair's pooled episodes.
+
+    Non-overlapping Wilson intervals are a stricter bar than a test (two rates can differ with overlapping
+    intervals), so each column gets every pair tested, Holm-corrected over that column's pairs. Pooling
+    treats episodes of different training seeds as independent, which understates the seed-to-seed spread:
+    a pair that survives is a candidate difference, not a settled one.
+    """
+    from itertools import combinations
+
+    from scipy.stats import fisher_exact
+
+    columns: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        if r.get("episodes"):
+            columns.setdefault((r["task"], r["column"]), []).append(r)
+    lines = []
+    for (task, col), rs in columns.items():
+        pairs = []
+        for a, b in combinations(rs, 2):
+            table = [[a["successes"], a["episodes"] - a["successes"]], [b["successes"], b["episodes"] - b["successes"]]]
+            pairs.append((float(fisher_exact(table).pvalue), a, b))
+        if not pairs:
+            continue
+        pairs.sort(key=lambda t: t[0])
+        m, kept = len(pairs), 0
+        while kept < m and pairs[kept][0] <= alpha / (m - kept):  # Holm's step-down
+            kept += 1
+
+        def name(p, a, b):
+            return (f"{a['configuration']} {a['successes']}/{a['episodes']} vs {b['configuration']} "
+                    f"{b['successes']}/{b['episodes']} (p = {p:.2g})")
+
+        where = task if col == "task" else f"{task} {col}"
+        differ = "; ".join(f"{a['configuration']} vs {b['configuration']} (p = {p:.2g})" for p, a, b in pairs[:kept])
+        closest = f"; closest of the rest: {name(*pairs[kept])}" if kept < m else ""
+        lines.append(f"- {where}: {kept} of {m} pairs differ at {alpha} after Holm: {differ or 'none'}{closest}.")
+    if not lines:
+        return ""
+    return ("Pairwise differences (Fisher's exact test on pooled episodes, two-sided, Holm-corrected per column; "
+            "pooling ignores the seed-to-seed spread):\n\n" + "\n".join(lines) + "\n")
+
+
 def finished_main_runs(all_runs: list[Run], results: dict, tok: str, task: str) -> list[Run]:
     """The finished runs of the main table's "ICRT + <tok>" row on ``task`` (the tokenizer's defaults)."""
     return [r for r in all_runs if r.config.policy_type == "icrt_histat" and r.task == task
@@ -221,6 +264,8 @@ def write_report(tables: list[str], all_runs: list[Run], results_dir: Path, prof
     for name in tables:
         if name in TABLES:
             md, r = success_table(name, all_runs, results, profile)
+            tests = pairwise_differences(r)
+            md += f"\n{tests}" if tests else ""
         elif name == "smoothness":
             md, r = smoothness_table(all_runs, results, score_of)
         elif name == "runtime":
