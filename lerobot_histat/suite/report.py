@@ -76,6 +76,12 @@ def success_table(name: str, all_runs: list[Run], results: dict, profile) -> tup
     return "\n".join(lines) + "\n", rows
 
 
+def _versus(p: float, a: dict, b: dict, counts: bool = False) -> str:
+    def side(r):
+        return f"{r['configuration']} {r['successes']}/{r['episodes']}" if counts else r["configuration"]
+    return f"{side(a)} vs {side(b)} (p = {p:.2g})"
+
+
 def pairwise_differences(rows: list[dict], alpha: float = 0.05) -> str:
     """Which configurations of a success table differ: Fisher's exact test on each pair's pooled episodes.
 
@@ -104,14 +110,9 @@ def pairwise_differences(rows: list[dict], alpha: float = 0.05) -> str:
         m, kept = len(pairs), 0
         while kept < m and pairs[kept][0] <= alpha / (m - kept):  # Holm's step-down
             kept += 1
-
-        def name(p, a, b):
-            return (f"{a['configuration']} {a['successes']}/{a['episodes']} vs {b['configuration']} "
-                    f"{b['successes']}/{b['episodes']} (p = {p:.2g})")
-
         where = task if col == "task" else f"{task} {col}"
-        differ = "; ".join(f"{a['configuration']} vs {b['configuration']} (p = {p:.2g})" for p, a, b in pairs[:kept])
-        closest = f"; closest of the rest: {name(*pairs[kept])}" if kept < m else ""
+        differ = "; ".join(_versus(*pair) for pair in pairs[:kept])
+        closest = f"; closest of the rest: {_versus(*pairs[kept], counts=True)}" if kept < m else ""
         lines.append(f"- {where}: {kept} of {m} pairs differ at {alpha} after Holm: {differ or 'none'}{closest}.")
     if not lines:
         return ""
