@@ -16,6 +16,10 @@ piece                                  what it relies on (used by)
                                        (cleared after compaction, ``recording/compaction.py``)
 :data:`EVAL_STEP_LIMIT_ATTRIBUTE`      ``lerobot-eval``'s rollout reads ``env._max_episode_steps``
                                        from each env (our env types set it, ``envs/base.py``)
+:func:`atomic_metadata_writes`        ``lerobot.datasets.io_utils.write_json`` and
+                                       ``lerobot.datasets.dataset_metadata.write_tasks``, the
+                                       bindings LeRobot writes ``info.json``/``stats.json`` and
+                                       ``tasks.parquet`` through (``recording/recorder.py``)
 =====================================  ==========================================================
 """
 
@@ -25,7 +29,10 @@ import contextlib
 import hashlib
 import importlib
 import itertools
+import json
+import os
 import re
+import tempfile
 import importlib.metadata
 import warnings
 from collections.abc import Iterator
@@ -172,6 +179,60 @@ def resume_dataset(repo_id: str, root: Path, **resume_kwargs):
     require("lerobot.datasets.dataset_metadata", "load_episodes")
     with _attribute_replaced(metadata_module, "load_episodes", read_episode_metadata):
         return LeRobotDataset.resume(repo_id, root=root, **resume_kwargs)
+
+
+# -- crash-safe metadata writes -------------------------------------------------------------------------------
+def _replace_atomically(path: Path, write) -> None:
+    """``write(tmp_path)`` into a temporary file beside ``path``, fsync it, then rename it over ``path``: a
+    reader (or a ``kill -9``) sees the old file or the new one, never a truncated one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json_atomically(data: Any, fpath: Path) -> None:
+    """Drop-in for ``lerobot.utils.io_utils.write_json`` (same content and format), written atomically."""
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(data, f, indent=4, ensure_ascii=False)
+
+    _replace_atomically(Path(fpath), write)
+
+
+def write_tasks_atomically(tasks, local_dir: Path) -> None:
+    """Drop-in for ``lerobot.datasets.io_utils.write_tasks``, written atomically."""
+    path = Path(local_dir) / require("lerobot.datasets.utils", "DEFAULT_TASKS_PATH")
+    _replace_atomically(path, tasks.to_parquet)
+
+
+@contextlib.contextmanager
+def atomic_metadata_writes() -> Iterator[None]:
+    """While active, LeRobot writes ``meta/info.json``, ``meta/stats.json`` and ``meta/tasks.parquet``
+    atomically.
+
+    Why: LeRobot rewrites ``info.json`` and ``stats.json`` after every saved episode by truncating and
+    rewriting them in place, so a ``kill -9`` during that write leaves an empty ``info.json`` and a dataset
+    nothing can open (seen in CI: the recorder's kill test). Swapped where LeRobot looks them up:
+    ``write_info``/``write_stats`` read ``write_json`` from ``lerobot.datasets.io_utils``, and
+    ``LeRobotDatasetMetadata`` reads ``write_tasks`` from ``lerobot.datasets.dataset_metadata``.
+    """
+    io_utils = importlib.import_module("lerobot.datasets.io_utils")
+    metadata_module = importlib.import_module("lerobot.datasets.dataset_metadata")
+    require("lerobot.datasets.io_utils", "write_json")
+    require("lerobot.datasets.dataset_metadata", "write_tasks")
+    with _attribute_replaced(io_utils, "write_json", write_json_atomically), \
+            _attribute_replaced(metadata_module, "write_tasks", write_tasks_atomically):
+        yield
 
 
 # -- LeRobotDataset v3's file layout ---------------------------------------------------------------------------

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import json
 from pathlib import Path
 
 import numpy as np
@@ -133,6 +134,63 @@ def test_resume_dataset_without_lerobots_binding_fails_clearly(tmp_path, monkeyp
     monkeypatch.delattr(dataset_metadata, "load_episodes")
     with pytest.raises(compat.LeRobotCompatError, match="lerobot.datasets.dataset_metadata.load_episodes"):
         compat.resume_dataset("local/compat", root=root)
+
+
+# -- crash-safe metadata writes ---------------------------------------------------------------------------
+def test_lerobots_own_json_write_truncates_in_place_and_ours_keeps_the_old_file(tmp_path):
+    """The failure the swap exists for: a write that dies half-way (here json.dump meeting an object it cannot
+    serialise, after writing the first keys) leaves LeRobot's file cut short, ours the previous content."""
+    from lerobot.datasets import io_utils
+
+    path = tmp_path / "meta" / "info.json"
+    half_written = {"total_episodes": 3, "unserialisable": object()}
+    for writer, survives in ((io_utils.write_json, False), (compat.write_json_atomically, True)):
+        io_utils.write_json({"total_episodes": 2}, path)
+        with pytest.raises(TypeError):
+            writer(half_written, path)
+        text = path.read_text()
+        if survives:
+            assert json.loads(text) == {"total_episodes": 2}
+        else:
+            with pytest.raises(json.JSONDecodeError):
+                json.loads(text)
+    assert sorted(p.name for p in path.parent.iterdir()) == ["info.json"], "no temporary file may be left"
+    compat.write_json_atomically({"b": [1.5], "a": "é"}, path)
+    expected = tmp_path / "lerobot.json"
+    io_utils.write_json({"b": [1.5], "a": "é"}, expected)
+    assert path.read_bytes() == expected.read_bytes(), "the same bytes LeRobot writes"
+
+
+def test_atomic_metadata_writes_route_lerobots_info_stats_and_tasks_writes_and_restore_them(tmp_path, monkeypatch):
+    from lerobot.datasets import dataset_metadata, io_utils
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    written = []
+    json_writer, tasks_writer = compat.write_json_atomically, compat.write_tasks_atomically
+    monkeypatch.setattr(compat, "write_json_atomically",
+                        lambda data, fpath: (written.append(Path(fpath).name), json_writer(data, fpath)))
+    monkeypatch.setattr(compat, "write_tasks_atomically",
+                        lambda tasks, root: (written.append("tasks.parquet"), tasks_writer(tasks, root)))
+    originals = io_utils.write_json, dataset_metadata.write_tasks
+    root = tmp_path / "ds"
+    with compat.atomic_metadata_writes():
+        ds = LeRobotDataset.create("local/compat", fps=10, features=STATE_FEATURES, root=root, use_videos=True)
+        _add_episode(ds, 0)
+        ds.finalize()
+    assert {"info.json", "stats.json", "tasks.parquet"} <= set(written), (
+        f"LeRobot no longer writes its metadata through the swapped bindings (saw {written})")
+    assert (io_utils.write_json, dataset_metadata.write_tasks) == originals, "LeRobot's writers must be put back"
+    back = LeRobotDataset("local/compat", root=root)
+    assert back.num_episodes == 1 and len(back) == 4 and list(back.meta.tasks.index) == ["task 0"]
+
+
+def test_atomic_metadata_writes_without_lerobots_binding_fails_clearly(monkeypatch):
+    from lerobot.datasets import io_utils
+
+    monkeypatch.delattr(io_utils, "write_json")
+    with pytest.raises(compat.LeRobotCompatError, match="lerobot.datasets.io_utils.write_json"):
+        with compat.atomic_metadata_writes():
+            pass
 
 
 # -- the v3 file layout ------------------------------------------------------------------------------------

@@ -459,6 +459,34 @@ def test_repair_rolls_back_info_written_ahead(tmp_path):
     assert rec.recover_interrupted(root) == []
 
 
+def test_recording_writes_lerobots_metadata_atomically(tmp_path, monkeypatch):
+    """LeRobot rewrites info.json/stats.json in place after each episode (a kill -9 then leaves an empty
+    info.json, as CI once saw in the kill test above); the recorder routes those writes through tmp + rename."""
+    from lerobot.datasets import io_utils
+
+    from lerobot_histat import compat
+
+    written, lerobots = [], io_utils.write_json
+    atomic = compat.write_json_atomically
+    monkeypatch.setattr(compat, "write_json_atomically",
+                        lambda data, fpath: (written.append(Path(fpath).name), atomic(data, fpath)))
+    root = tmp_path / "ds"
+    rec.record_dataset(make_cfg(root, num_episodes=2, use_videos=False), expert_factory=fake_expert_factory)
+    assert written.count("info.json") >= 2 and "stats.json" in written, written
+    assert io_utils.write_json is lerobots, "LeRobot's writer is put back after the recording"
+    assert load(root).num_episodes == 2
+
+
+def test_root_with_truncated_info_json_is_refused_untouched(tmp_path):
+    root = tmp_path / "ds"
+    rec.record_dataset(make_cfg(root, num_episodes=1), expert_factory=fake_expert_factory)
+    (root / "meta" / "info.json").write_text("")
+    before = tree_digest(root)
+    with pytest.raises(rec.DatasetMismatchError, match="info.json is not valid JSON.*new --root"):
+        rec.record_dataset(make_cfg(root, num_episodes=2), expert_factory=fake_expert_factory)
+    assert tree_digest(root) == before
+
+
 # -- bad input ---------------------------------------------------------------------------------------------
 def test_root_with_different_dataset_is_refused_untouched(tmp_path):
     root = tmp_path / "ds"

@@ -38,7 +38,14 @@ def check_compatible(root: Path, features: dict, fps: int, robot_type: str) -> N
     """Raise :class:`DatasetMismatchError` when the dataset at ``root`` is not what we would write."""
     from lerobot.datasets.io_utils import load_info
 
-    info = load_info(root)
+    try:
+        info = load_info(root)
+    except ValueError as e:  # json.JSONDecodeError: an info.json cut short by a write LeRobot did in place
+        raise DatasetMismatchError(
+            f"--root {root}: meta/info.json is not valid JSON ({e}), so the dataset cannot be opened; nothing "
+            "was written. It was probably cut short by an interrupted write outside lerobot-histat-record (which "
+            "writes it atomically). Restore it from a copy, or record into a new --root."
+        ) from None
     diffs = ft.feature_differences(info.features, features, ("the existing dataset", "the new recording"))
     problems = [f"features: {d}" for d in diffs]
     if int(info.fps) != int(fps):

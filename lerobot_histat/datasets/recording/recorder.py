@@ -7,6 +7,7 @@ import time
 from collections import deque
 from concurrent.futures import Future
 
+from lerobot_histat import compat
 from lerobot_histat.datasets import features as ft
 from lerobot_histat.datasets.recording.compaction import compact_dataset, recover_compaction
 from lerobot_histat.datasets.recording.config import RecordConfig, TaskReport
@@ -34,6 +35,13 @@ def record_dataset(cfg: RecordConfig, expert_factory: ExpertFactory | None = Non
     closure) makes the recording fall back to one worker (in this process) with a logged warning. Spawned
     workers re-import the calling script: a script calling this needs ``if __name__ == "__main__":``.
     """
+    # LeRobot rewrites info.json/stats.json in place after every episode; a kill -9 mid-write would leave
+    # an empty info.json, so the recording's metadata writes go through tmp + rename.
+    with compat.atomic_metadata_writes():
+        return _record_dataset(cfg, expert_factory)
+
+
+def _record_dataset(cfg: RecordConfig, expert_factory: ExpertFactory | None) -> list[TaskReport]:
     from tqdm.auto import tqdm
 
     root = cfg.root_path
