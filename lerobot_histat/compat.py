@@ -32,7 +32,6 @@ import itertools
 import json
 import os
 import re
-import tempfile
 import importlib.metadata
 import warnings
 from collections.abc import Iterator
@@ -187,8 +186,8 @@ def _replace_atomically(path: Path, write) -> None:
     reader (or a ``kill -9``) sees the old file or the new one, never a truncated one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
+    # not mkstemp: its 0600 mode would replace the file's usual umask mode
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         write(Path(tmp))
         with open(tmp, "rb") as f:

@@ -159,6 +159,7 @@ def test_lerobots_own_json_write_truncates_in_place_and_ours_keeps_the_old_file(
     expected = tmp_path / "lerobot.json"
     io_utils.write_json({"b": [1.5], "a": "é"}, expected)
     assert path.read_bytes() == expected.read_bytes(), "the same bytes LeRobot writes"
+    assert path.stat().st_mode == expected.stat().st_mode, "and the same file mode"
 
 
 def test_atomic_metadata_writes_route_lerobots_info_stats_and_tasks_writes_and_restore_them(tmp_path, monkeypatch):
