@@ -30,7 +30,6 @@ import hashlib
 import importlib
 import itertools
 import json
-import os
 import re
 import importlib.metadata
 import warnings
@@ -39,6 +38,8 @@ from pathlib import Path
 from typing import Any
 
 from packaging.version import InvalidVersion, Version
+
+from lerobot_histat.atomic_write import replace_atomically
 
 #: The LeRobot release series this module was written for, and the release it was tested with.
 SUPPORTED_SERIES = (0, 6)
@@ -181,23 +182,6 @@ def resume_dataset(repo_id: str, root: Path, **resume_kwargs):
 
 
 # -- crash-safe metadata writes -------------------------------------------------------------------------------
-def _replace_atomically(path: Path, write) -> None:
-    """``write(tmp_path)`` into a temporary file beside ``path``, fsync it, then rename it over ``path``: a
-    reader (or a ``kill -9``) sees the old file or the new one, never a truncated one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # not mkstemp: its 0600 mode would replace the file's usual umask mode
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        write(Path(tmp))
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_json_atomically(data: Any, fpath: Path) -> None:
     """Drop-in for ``lerobot.utils.io_utils.write_json`` (same content and format), written atomically."""
 
@@ -205,13 +189,13 @@ def write_json_atomically(data: Any, fpath: Path) -> None:
         with open(tmp, "w", encoding="utf-8") as f:
             json.dump(data, f, indent=4, ensure_ascii=False)
 
-    _replace_atomically(Path(fpath), write)
+    replace_atomically(fpath, write)
 
 
 def write_tasks_atomically(tasks, local_dir: Path) -> None:
     """Drop-in for ``lerobot.datasets.io_utils.write_tasks``, written atomically."""
     path = Path(local_dir) / require("lerobot.datasets.utils", "DEFAULT_TASKS_PATH")
-    _replace_atomically(path, tasks.to_parquet)
+    replace_atomically(path, tasks.to_parquet)
 
 
 @contextlib.contextmanager

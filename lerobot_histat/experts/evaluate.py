@@ -30,6 +30,7 @@ from lerobot.envs.configs import EnvConfig
 from tqdm import tqdm
 
 import lerobot_histat.envs  # noqa: F401  (registers our env types before draccus parses --env.type)
+from lerobot_histat.atomic_write import write_text_atomically
 from lerobot_histat.compat import EVAL_STEP_LIMIT_ATTRIBUTE
 
 logger = logging.getLogger(__name__)
@@ -133,10 +134,7 @@ def merge_result(path: Path, env_type: str, result: dict[str, Any], extra: dict[
                 "pass --output=OTHER.json (not overwriting it)"
             )
     data["tasks"][result_key(result)] = {**result, **extra}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(tmp, path)
+    write_text_atomically(path, json.dumps(data, indent=2) + "\n")
     return data
 
 

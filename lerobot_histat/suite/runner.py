@@ -16,6 +16,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
+from lerobot_histat.atomic_write import write_text_atomically
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
 from lerobot_histat.experts.evaluate import wilson_interval
 from lerobot_histat.seeds import first_seed
@@ -27,10 +28,7 @@ logger = logging.getLogger(__name__)
 
 def _write_json(path: Path, data: dict) -> None:
     """Atomically: a reader never sees half a file, and a crash leaves either the old file or none."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=1, default=str) + "\n")
-    tmp.replace(path)
+    write_text_atomically(path, json.dumps(data, indent=1, default=str) + "\n")
 
 
 class Suite:

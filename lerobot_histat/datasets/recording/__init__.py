@@ -22,13 +22,13 @@ Behaviour worth knowing:
   re-opened with ``LeRobotDataset.resume``; a crash or ``kill -9`` loses at most the episode being
   recorded. On the next run, traces of an interrupted episode (unreadable trailing metadata file,
   counters in ``info.json`` that ran ahead) are repaired; the files set aside go to
-  ``<root>/.interrupted/`` (nothing is deleted). LeRobot rewrites ``info.json``/``stats.json`` in place
-  after every episode; while recording, those writes (and ``tasks.parquet``'s) go through a temporary
-  file and a rename (``compat.atomic_metadata_writes``), so a kill mid-write cannot leave them empty. While recording, each episode therefore lives in its
+  ``<root>/.interrupted/`` (nothing is deleted). While recording, each episode therefore lives in its
   own parquet/mp4 files; when a run completes every task, they are packed into LeRobot's usual large
   files by ``packing.py`` (each file read and written once; built in a copy beside the root, checked,
   swapped in by two renames; ``--compact=false`` skips it). ``--checkpoint_every=N`` trades
-  durability for fewer checkpoints.
+  durability for fewer checkpoints. LeRobot rewrites ``info.json``/``stats.json`` in place after every
+  episode; while recording, those writes (and ``tasks.parquet``'s) go through a temporary file and a
+  rename (``compat.atomic_metadata_writes``), so a kill mid-write cannot leave them empty.
 * Seeds: attempt ``a`` of a task resets the env with ``seed + a`` and seeds the expert's rng with it;
   attempts are counted in ``<root>/meta/histat_recording.json`` (written before each attempt), so a
   resumed run never repeats a seed.

@@ -7,9 +7,9 @@ seed's outcome), always atomically.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
+from lerobot_histat.atomic_write import write_text_atomically
 from lerobot_histat.datasets.recording.dataset_root import SIDECAR
 
 
@@ -23,14 +23,7 @@ def load_sidecar(root: Path) -> dict:
 
 def save_sidecar(root: Path, data: dict) -> None:
     """Atomic write (tmp + rename) so a crash never leaves a half-written counter file."""
-    path = root / SIDECAR
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_text_atomically(root / SIDECAR, json.dumps(data, indent=1))
 
 
 def next_seed(state: dict, base_seed: int) -> int:
