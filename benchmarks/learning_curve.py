@@ -32,7 +32,8 @@ import time
 from pathlib import Path
 
 from lerobot_histat.bench.machine import cpu_model
-from lerobot_histat.bench.stats import wilson
+from lerobot_histat.metrics.stats import wilson
+from lerobot_histat.seeds import first_seed
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
@@ -60,6 +61,14 @@ def demo_train_args() -> list[str]:
     keep = ("--policy.", "--batch_size=", "--num_workers=")
     return [ln.strip() for ln in (REPO / "configs" / "icrt_histat_cpu.args").read_text().splitlines()
             if ln.strip().startswith(keep) and not ln.strip().startswith("--policy.push_to_hub")]
+
+
+def demo_steps(env_type: str) -> int:
+    """The demo's training steps, as examples/demo.sh reads them: the last ``--steps`` of its args files."""
+    files = ["icrt_histat_cpu.args"] + (["icrt_histat_cpu_lift.args"] if env_type == "robosuite" else [])
+    steps = [ln.split("=", 1)[1] for f in files for ln in (REPO / "configs" / f).read_text().splitlines()
+             if ln.strip().startswith("--steps=")]
+    return int(steps[-1])
 
 
 def train_config(train_dir: Path) -> dict:
@@ -131,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="training steps (default: the demo's)")
     ap.add_argument("--every", type=int, default=None, help="checkpoint every N steps (default: steps / 6)")
     ap.add_argument("--episodes", type=int, default=50, help="evaluation episodes per checkpoint")
-    ap.add_argument("--seed", type=int, default=100000)
+    ap.add_argument("--seed", type=int, default=first_seed("validation"), help="first evaluation seed")
     ap.add_argument("--val-episodes", type=int, default=20)
     ap.add_argument("--train-args", default="", help="extra lerobot-train options")
     ap.add_argument("--train-dir", type=Path, default=None,
@@ -143,10 +152,9 @@ def main(argv: list[str] | None = None) -> int:
     # examples/demo.sh sets EPISODES and STEPS in `if [ robosuite ]; then ...; else ...; fi`: the first
     # default of each is robosuite's, the last ManiSkill's.
     eps = re.findall(r"EPISODES=\$\{DEMO_EPISODES:-(\d+)\}", demo) or ["500"]
-    demo_steps = re.findall(r"STEPS=\$\{DEMO_STEPS:-(\d+)\}", demo) or ["3000"]
     pick = 0 if a.env_type == "robosuite" else -1
     demos = a.demos or int(eps[pick])
-    steps = a.steps or int(demo_steps[pick])
+    steps = a.steps or demo_steps(a.env_type)
     if a.train_dir is not None:  # what that run really used
         if not (a.train_dir / "checkpoints" / "last").exists():
             raise SystemExit(f"{a.train_dir} has no checkpoints/last: pass a lerobot-train --output_dir that finished")

@@ -3,40 +3,44 @@
 #   1. record scripted-expert demonstrations into a LeRobotDataset (lerobot-histat-record)
 #   2. train icrt_histat with the HiST-AT tokenizer (LeRobot's own lerobot-train)
 #   3. evaluate on new episodes with LeRobot's own lerobot-eval (success rate + rollout videos)
-# Every knob is an environment variable; see the README ("What make demo does").
+# Every knob is an environment variable (docs/demo.md); the training options are configs/icrt_histat_cpu*.args.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 ENV_TYPE=${DEMO_ENV_TYPE:-maniskill}
-# Enough demonstrations to cover the task's variation (see results/learning_debug.md: 60 PickCube demos
-# are memorised; 500 reach 85% of new episodes, 800 90%). robosuite Lift episodes are about twice as long
-# as PickCube's. PickCube trains 2500 steps so that recording 800 demos still fits the 30-minute budget.
+# Enough demonstrations to cover the task's variation (docs/demo.md: 60 PickCube demos are memorised;
+# 500 reach 85% of new episodes, 800 90%). robosuite Lift episodes are about twice as long as PickCube's.
 # (benchmarks/learning_curve.py reads these defaults: robosuite's first, ManiSkill's second.)
+ARGS_FILES=(configs/icrt_histat_cpu.args)
 if [ "$ENV_TYPE" = robosuite ]; then
   TASK=${DEMO_TASK:-Lift}
   ROBOT=${DEMO_ROBOT:-UR5e}
   EPISODES=${DEMO_EPISODES:-200}
-  STEPS=${DEMO_STEPS:-3000}
+  ARGS_FILES+=(configs/icrt_histat_cpu_lift.args)
 else
   TASK=${DEMO_TASK:-PickCube-v1}
   ROBOT=${DEMO_ROBOT:-}
   EPISODES=${DEMO_EPISODES:-800}
-  STEPS=${DEMO_STEPS:-2500}
 fi
-BATCH=${DEMO_BATCH:-16}
-WORKERS=${DEMO_WORKERS:-2}
+# The training options come from the configs (one place, so the demo and the docs cannot disagree); the
+# knobs below override them, as later lerobot-train options win.
+mapfile -t TRAIN_ARGS < <(sed -e 's/#.*//' -e 's/^[[:space:]]*//' -e 's/[[:space:]]*$//' "${ARGS_FILES[@]}" | grep -v '^$')
+arg() { local v=""; for a in "${TRAIN_ARGS[@]}"; do [[ $a == "$1="* ]] && v=${a#*=}; done; echo "$v"; }
+STEPS=${DEMO_STEPS:-$(arg --steps)}
+BATCH=${DEMO_BATCH:-$(arg --batch_size)}
+WORKERS=${DEMO_WORKERS:-$(arg --num_workers)}
 # A checkpoint every SAVE_FREQ steps: benchmarks/learning_curve.py --train-dir reads the curve off them.
-SAVE_FREQ=${DEMO_SAVE_FREQ:-500}
+SAVE_FREQ=${DEMO_SAVE_FREQ:-$(arg --save_freq)}
+DEVICE=${DEMO_DEVICE:-$(arg --policy.device)}
+TOKENIZER=${DEMO_TOKENIZER:-$(arg --policy.tokenizer.type)}
 # bfloat16 autocast on a GPU. On a CPU it is off by default: with AMX, LeRobot's training loop was no
-# faster under autocast here (updt_s 0.33 vs 0.27-0.34 s per batch of 16 on 2 cores, separate runs), and
-# the settings that learn were measured in float32; DEMO_AMP=true turns it on.
+# faster under autocast (results/BENCHMARKS.md), and the settings that learn were measured in float32;
+# DEMO_AMP=true turns it on.
 AMP=${DEMO_AMP:-auto}
 if [ "$AMP" = auto ]; then
-  if [ "${DEMO_DEVICE:-cpu}" != cpu ]; then AMP=true; else AMP=false; fi
+  if [ "$DEVICE" != cpu ]; then AMP=true; else AMP=false; fi
 fi
 EVAL_EPISODES=${DEMO_EVAL_EPISODES:-50}
-DEVICE=${DEMO_DEVICE:-cpu}
-TOKENIZER=${DEMO_TOKENIZER:-histat}
 OUT=${DEMO_OUT:-outputs/demo}
 EXTRA_TRAIN_ARGS=${DEMO_TRAIN_ARGS:-}
 
@@ -67,10 +71,10 @@ else
   rm -rf "$TRAIN_DIR"
   # The policy's defaults are the ones that learn (see the README); only the budget is set here.
   # shellcheck disable=SC2086
-  $BIN/lerobot-train --policy.type=icrt_histat --policy.tokenizer.type="$TOKENIZER" \
+  $BIN/lerobot-train "${TRAIN_ARGS[@]}" --policy.tokenizer.type="$TOKENIZER" \
     --dataset.repo_id="$REPO_ID" --dataset.root="$DATA" \
-    --policy.device="$DEVICE" --policy.use_amp="$AMP" --policy.push_to_hub=false --wandb.enable=false \
-    --batch_size="$BATCH" --steps="$STEPS" --save_freq="$SAVE_FREQ" --log_freq=100 \
+    --policy.device="$DEVICE" --policy.use_amp="$AMP" \
+    --batch_size="$BATCH" --steps="$STEPS" --save_freq="$SAVE_FREQ" \
     --num_workers="$WORKERS" --output_dir="$TRAIN_DIR" --job_name="demo_${TOKENIZER}" $EXTRA_TRAIN_ARGS \
     2>&1 | tee "$TRAIN_DIR.log"
 fi
@@ -88,23 +92,14 @@ done_stage eval
 
 $BIN/python - "$EVAL_DIR" "$CKPT" "$((SECONDS - T0))" "$EVAL_SEED" <<'PY'
 import json, pathlib, sys
+
+from lerobot_histat.metrics.stats import wilson
+
 eval_dir, ckpt, total, seed = pathlib.Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 info = json.loads((eval_dir / "eval_info.json").read_text())
 overall = info.get("overall", info.get("aggregated", {}))
 sr = overall.get("pc_success")
 n = overall.get("n_episodes")
-
-
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate (honest for small n and rates near 0 or 1)."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * ((p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
 videos = sorted(str(p) for p in eval_dir.rglob("*.mp4"))
 print("\n=== demo finished in %d s (record + train + eval) ===" % total)
 if sr is not None and n:

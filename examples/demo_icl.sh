@@ -15,7 +15,7 @@ PROMPT_EPISODES=${DEMO_ICL_PROMPT_EPISODES:-5}  # per pair, all nine, other seed
 # 3000 steps with 16 prompt frames (the family's max_prompt_steps, cube_to_zone.json; evenly spaced over
 # the demonstration, first and last kept): 17 min of training here, what fits the demo in 45 minutes.
 # Chosen on validation seeds against the first recipe, 5000 steps with 48 (a whole demonstration, 38 min):
-# right prompt 50/54 trained and 49/51 held-out pairs (results/icl/table_validation_demo3000.md); both
+# right prompt 50/54 trained and 49/51 held-out pairs (results/icl/prompted_demo_recipe_validation.md); both
 # recipes' test-seed tables are in the README.
 STEPS=${DEMO_ICL_STEPS:-3000}
 BATCH=${DEMO_ICL_BATCH:-16}

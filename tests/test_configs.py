@@ -13,8 +13,19 @@ CONFIGS = sorted(CONFIG_DIR.glob("*.args"))
 NOT_POLICY_FIELDS = ("--policy.type=", "--policy.device=", "--policy.push_to_hub=")
 
 
-def _options(path: Path) -> list[str]:
+def _own_options(path: Path) -> list[str]:
     return [ln.strip() for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+
+
+def _options(path: Path) -> list[str]:
+    """A file without ``--policy.type`` is an overlay (e.g. ``icrt_histat_cpu_lift.args``): it is used after
+    the file its name extends (``icrt_histat_cpu.args``), so it is checked on top of that one."""
+    opts = _own_options(path)
+    if any(o.startswith("--policy.type=") for o in opts):
+        return opts
+    base = path.with_name(path.stem.rsplit("_", 1)[0] + ".args")
+    assert base.is_file(), f"{path.name} names no --policy.type and extends no file ({base.name} is missing)"
+    return _options(base) + opts
 
 
 def _policy_type(opts: list[str]) -> str:
@@ -80,3 +91,17 @@ def test_readme_lists_every_option_file():
     readme = (CONFIG_DIR / "README.md").read_text()
     for path in CONFIGS:
         assert f"`{path.name}`" in readme, f"configs/README.md does not describe {path.name}"
+
+
+def test_the_demo_reads_its_training_options_from_the_configs():
+    """examples/demo.sh takes steps, batch and tokenizer from configs/icrt_histat_cpu*.args, so the two
+    cannot disagree; the knobs only override them."""
+    import re
+
+    repo = Path(__file__).resolve().parents[1]
+    demo = (repo / "examples" / "demo.sh").read_text()
+    assert "configs/icrt_histat_cpu.args" in demo and "configs/icrt_histat_cpu_lift.args" in demo
+    for knob, key in [("DEMO_STEPS", "--steps"), ("DEMO_BATCH", "--batch_size"),
+                      ("DEMO_TOKENIZER", "--policy.tokenizer.type")]:
+        assert re.search(rf"\$\{{{knob}:-\$\(arg {re.escape(key)}\)\}}", demo), knob
+    assert not re.search(r"DEMO_STEPS:-\d", demo), "a hard-coded step count in demo.sh would drift from the configs"
