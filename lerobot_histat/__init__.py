@@ -1,6 +1,8 @@
 """lerobot-histat: the HiST-AT action tokenizer and the ICRT in-context policy for LeRobot."""
 
-__version__ = "0.1.0"
+from lerobot_histat.version import __version__
+
+__all__ = ["__version__", "register"]
 
 
 def register() -> None:

@@ -15,8 +15,8 @@ from lerobot_histat.experts.evaluate import (
     merge_result,
     result_key,
     run_expert_episode,
-    wilson_interval,
 )
+from lerobot_histat.metrics.stats import wilson_interval
 
 TASKS = ("PickCube-v1", "PushCube-v1", "StackCube-v1")
 

@@ -302,9 +302,11 @@ def test_kill_9_mid_recording_then_resume(tmp_path, num_workers):
     root = tmp_path / "ds"
     args = ["--env.type=histat_fake", "--env.step_sleep_s=0.01", f"--root={root}", "--repo_id=local/fake",
             "--num_episodes=30", "--use_videos=false", f"--num_workers={num_workers}"]
-    code = f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import test_record; test_record._cli_main()"
-    proc = subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    # ``python -c`` puts its working directory first on sys.path, so run it from this folder to import this
+    # module (the package itself is installed in the environment).
+    proc = subprocess.Popen([sys.executable, "-c", "import test_record; test_record._cli_main()", *args],
+                            cwd=Path(__file__).parent, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            env={**os.environ, "HF_HUB_OFFLINE": "1"})
     deadline = time.time() + 90
     try:
         while time.time() < deadline and proc.poll() is None:

@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from lerobot_histat import compat
-from lerobot_histat.bench.stats import wilson
+from lerobot_histat.metrics.stats import wilson
 from lerobot_histat.suite.lerobot_cli import read_eval_info, run_logged  # offline env, log file, error with its tail
 
 logger = logging.getLogger("policy_compare")

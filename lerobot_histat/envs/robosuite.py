@@ -92,8 +92,8 @@ ACTION_DIMS_BY_MODE = {"OSC_POSE": 6, "IK_POSE": 6, "OSC_POSITION": 3}  # joint 
 
 def _robosuite():
     """Import robosuite with an offscreen GL backend chosen (EGL unless the user set one)."""
-    # MuJoCo picks its GL backend when first imported; EGL works on this machine kind with Mesa's
-    # software rasteriser, and on GPU machines with the vendor driver. OSMesa is the fallback.
+    # MuJoCo picks its GL backend when first imported; EGL works without a GPU through Mesa's software
+    # rasteriser, and on GPU machines with the vendor driver. OSMesa is the fallback.
     os.environ.setdefault("MUJOCO_GL", "egl")
     if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
         os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
@@ -292,7 +292,7 @@ class RobosuiteEnv(SimEnv):
             horizon=cfg.episode_length,
             ignore_done=True,  # we count steps ourselves (truncation) and end on success
             # hard_reset=True rebuilds the model every reset (re-drawing model-level randomness such
-            # as Lift's cube size, ~0.5 s each); off by default for speed.
+            # as Lift's cube size); that is slow, so it is off by default.
             hard_reset=cfg.hard_reset,
         )
         if pixels:

@@ -26,10 +26,14 @@ class ScriptedExpert(abc.ABC):
         """Next action (float32, shape ``env.action_space.shape``) for the env's current state."""
 
 
+# Filled by @register_expert. Importing this module runs the package ``__init__`` first, which imports
+# every expert module, so the registry is complete before any caller can use the functions below; they
+# need not import the package back, which would be an import cycle.
 _EXPERTS: dict[tuple[str, str], type[ScriptedExpert]] = {}
 
 
 def register_expert(cls: type[ScriptedExpert]) -> type[ScriptedExpert]:
+    """Class decorator: make ``cls`` the expert of each of its ``tasks``."""
     for key in cls.tasks:
         _EXPERTS[key] = cls
     return cls
@@ -37,14 +41,11 @@ def register_expert(cls: type[ScriptedExpert]) -> type[ScriptedExpert]:
 
 def registered_experts() -> list[tuple[str, str]]:
     """The ``(env_type, task)`` pairs that have a scripted expert, sorted."""
-    import lerobot_histat.experts  # noqa: F401  (registers all experts)
-
     return sorted(_EXPERTS)
 
 
 def make_expert(env_type: str, task: str, **kwargs) -> ScriptedExpert:
-    import lerobot_histat.experts  # noqa: F401  (registers all experts)
-
+    """A new expert for ``(env_type, task)``; ``kwargs`` go to its constructor."""
     try:
         return _EXPERTS[(env_type, task)](**kwargs)
     except KeyError:

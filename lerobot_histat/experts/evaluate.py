@@ -32,18 +32,9 @@ from tqdm import tqdm
 import lerobot_histat.envs  # noqa: F401  (registers our env types before draccus parses --env.type)
 from lerobot_histat.atomic_write import write_text_atomically
 from lerobot_histat.compat import EVAL_STEP_LIMIT_ATTRIBUTE
+from lerobot_histat.metrics.stats import wilson_interval
 
 logger = logging.getLogger(__name__)
-
-
-def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion (scipy's implementation)."""
-    if n <= 0:
-        raise ValueError(f"need at least one trial for an interval, got n={n}")
-    from scipy.stats import binomtest
-
-    ci = binomtest(int(successes), int(n)).proportion_ci(confidence_level=confidence, method="wilson")
-    return float(ci.low), float(ci.high)
 
 
 def run_expert_episode(env, expert, seed: int, rng: np.random.Generator | None = None,

@@ -1,4 +1,5 @@
-"""Evaluation metrics that are not success rates (latent smoothness of tokenizers)."""
+"""Evaluation metrics: latent smoothness of tokenizers (re-exported here), success-rate intervals
+(``stats``), prompt following and validation loss (import those submodules directly)."""
 
 from lerobot_histat.metrics.smoothness import (
     least_energy_smoothness,

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE, TaskVariant
-from lerobot_histat.experts.evaluate import wilson_interval
+from lerobot_histat.metrics.stats import wilson_interval
 
 logger = logging.getLogger(__name__)
 

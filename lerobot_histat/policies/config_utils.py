@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import logging
 
+from lerobot.configs import NormalizationMode
+
 from lerobot_histat.tokenizers.base import TokenizerConfig
 
 logger = logging.getLogger(__name__)
@@ -15,6 +17,13 @@ def default_tokenizer() -> TokenizerConfig:
     import lerobot_histat.tokenizers  # noqa: F401
 
     return TokenizerConfig.get_choice_class("histat")()
+
+
+def normalize_every_input() -> dict[str, NormalizationMode]:
+    """Mean/std for every feature type both policies read, ``ENV`` included. LeRobot's normaliser leaves a
+    type the mapping does not name raw, and ACT's own mapping has no ``ENV``: object poses in metres would
+    then reach the model unnormalised (docs/policies.md)."""
+    return {key: NormalizationMode.MEAN_STD for key in ("VISUAL", "STATE", "ENV", "ACTION")}
 
 
 def invalid_config(policy_type: str, message: str) -> None:

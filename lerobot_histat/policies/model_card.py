@@ -22,6 +22,8 @@ from typing import TYPE_CHECKING, Any
 
 from huggingface_hub import ModelCard, ModelCardData
 
+from lerobot_histat.version import __version__ as histat_version
+
 if TYPE_CHECKING:  # type hints only; keep this module import-light
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.configs.train import TrainPipelineConfig
@@ -167,8 +169,6 @@ def training_info(cfg: TrainPipelineConfig | None, num_processes: int | None = N
     if cfg is None:
         return None
     from lerobot import __version__ as lerobot_version
-
-    from lerobot_histat import __version__ as histat_version
 
     optimizer = getattr(cfg, "optimizer", None)
     info: dict[str, Any] = {"Training steps": cfg.steps, "Batch size (per process)": cfg.batch_size}

@@ -1,32 +1,24 @@
 """Object pointer: the policy's head points at one object per group and reads that object's own features.
 
-Why. In a scene with several alike objects (CubeToZone: three cubes, three zones) the action depends on the
-features of the ONE object the task names: the gripper-to-cube offset of the named cube. An MLP head has to
-build that selection by gating 48 inputs on what the decoder inferred from the prompt, and at CPU budgets it
-learns *when* the expert acts long before *where*: told the pair, a single-step MLP on CubeToZone succeeds in
-1/18 validation rollouts, given the named objects' features as extra inputs in 10/18
-(``benchmarks/icl_learnability_probe.py``, ``results/icl/learnability_probe_named_history4.json``). The pointer
-makes the selection a softmax over a group's members computed from the decoder state, and passes the picked
-member's own (normalised) input features to the head, exactly (the argmax; a blend of 0.95 and 0.05 would move
-a gripper offset by 5% of the distance to another cube, about the precision a grasp needs).
+Why. With several alike objects (CubeToZone: three cubes, three zones) the action depends on the features of
+the ONE object the task names (the gripper-to-cube offset of the named cube). An MLP head would have to learn
+that selection by gating all its inputs on what the decoder inferred from the prompt, and it learns *when*
+the expert acts long before *where*. The pointer makes the selection a softmax over a group's members
+computed from the decoder state, and passes the picked member's own (normalised) input features to the head,
+exactly (the argmax: any blend would pull a gripper offset towards another cube's).
 
-What trains the pointer. The action loss alone does not: on the oracle's data a pointer trained only through
-it lifts the named cube but never sets it down in the named zone (0/18), because the MLP learns the task from
-the state before any pick explains the actions better than another. So training also asks the pointer to name
-the objects the episode's task text names (``red_cube`` -> "put the **red cube** in the ..."): a
-cross-entropy at every query step, from a decoder state that can know the task only from the prompt. It is a
-training signal only; at inference the pointer reads the prompt (the task text is never an input). Probe
-results, validation seeds: ``results/icl/learnability_probe_pointer*_history4.json``.
+What trains the pointer. The action loss alone does not teach it where to point, so training also asks the
+pointer to name the objects the episode's task text names (``red_cube`` -> "put the **red cube** in the
+..."): a cross-entropy at every query step, from a decoder state that can know the task only from the prompt.
+It is a training signal only; at inference the pointer reads the prompt (the task text is never an input).
 
-Where the pick comes from (``source``). ``"decoder"``: a linear map of the decoder state. It picks the named
-cube on pairs never trained, but not the named zone: trained on 6 of the 9 (cube, zone) pairs, the decoder
-state encodes the pair as one of six, and on a held-out pair the zone pick falls on a zone trained with that
-cube (``benchmarks/icl_grasp_diagnosis.py``, validation seeds: the named cube in most steps of 6 of 6 held-out
-rollouts, the named zone in 1 of 6; ``results/icl/grasp_diagnosis_icrt_pointer_held_out_picks.json``).
+Where the pick comes from (``source``). ``"decoder"``: a linear map of the decoder state, which encodes the
+trained (cube, zone) pairs, so on a held-out pair its zone pick tends to fall on a zone trained with that cube.
 ``"prompt"`` (:class:`PromptMemberScorer`): each member is scored by one network shared by the group, from that
 member's own features in the prompt's frames (and the frame's robot state and action), max over the frames.
 Weights shared across members make the pick about what the demonstration does with an object (closes on it,
-lets go over it), whatever its colour, and the cube's and the zone's picks independent of each other.
+lets go over it), whatever its colour, and the cube's and the zone's picks independent of each other
+(evidence: docs/in_context.md).
 
 A group is objects whose features have the same layout in ``observation.environment_state`` (feature names
 differing only by the object's name: ``red_cube_pose_x`` / ``green_cube_pose_x``, ``tcp_to_red_cube_x`` /
@@ -152,9 +144,8 @@ class ObjectPointer(nn.Module):
     in ``x`` of the member the pointer picks (the argmax of its softmax; gradients through the softmax).
 
     The fusion is an MLP with two hidden layers of ``2 D``, so with the head behind it there are three hidden
-    layers between the picked features and the action: with one (the picked features concatenated in front of
-    a one-layer head), the oracle probe grasped as precisely but succeeded in 0/18 validation rollouts, with
-    three in 14/18 (``results/icl/learnability_probe_pointer_ce{_hard,_deep}_history4.json``)."""
+    layers between the picked features and the action: with one, a policy grasped as precisely but rarely
+    finished the task (evidence: docs/in_context.md)."""
 
     def __init__(self, d_model: int, groups: list[list[list[int]]], source: str = "decoder", context_dim: int = 0):
         super().__init__()

@@ -1,10 +1,9 @@
 """AdamW in one fused kernel: LeRobot's ``AdamWConfig`` with ``fused=True``.
 
 LeRobot's ``adamw`` builds ``torch.optim.AdamW`` with PyTorch's default implementation, which on a CPU is a
-Python loop over parameters (about 10 elementwise calls each): about 10% of an ``icrt_histat`` training step
-at the demo's size on 2 cores by ``torch.profiler``, and the fused kernel took the step to 0.95x in an
-interleaved A/B (``results/BENCHMARKS.md``). ``fused=True`` does the same update in one kernel per
-parameter group; the arithmetic is AdamW's (tested against the loop to 1e-6).
+Python loop over parameters (about 10 elementwise calls each), a visible share of a small policy's training
+step. ``fused=True`` does the same update in one kernel per parameter group; the arithmetic is AdamW's
+(tested against the loop to 1e-6). (evidence: docs/policies.md)
 """
 
 from __future__ import annotations

@@ -29,10 +29,18 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_histat.tokenizers.base import ActionTokenizer, TokenizerConfig, TokenizerOutput, check_codes
-from lerobot_histat.tokenizers.layers import build_mlp, matmul_macs
-from lerobot_histat.tokenizers.lipschitz import LipschitzMLP
+from lerobot_histat.tokenizers.layers import build_mlp
+from lerobot_histat.tokenizers.lipschitz import LipschitzLinear, LipschitzMLP
 from lerobot_histat.tokenizers.losses import LossBook, LossPart, reduce_rows, sq_norm_rows, valid_weights
 from lerobot_histat.tokenizers.quantize import CODEBOOK_INITS
+
+
+def matmul_macs(module: nn.Module) -> int:
+    """Multiply-adds per input row of every linear layer inside ``module`` (``nn.Linear`` and
+    :class:`~lerobot_histat.tokenizers.lipschitz.LipschitzLinear`), the unit of the FLOP counting rule
+    in :meth:`QuantizedAutoencoder.flops_per_action`."""
+    return sum(m.in_features * m.out_features for m in module.modules()
+               if isinstance(m, (nn.Linear, LipschitzLinear)))
 
 
 @dataclass
@@ -53,9 +61,8 @@ class CodebookConfig(AutoencoderConfig):
 
     codebook_init: str = "random"
     # Dead-code re-seeding: a code whose EMA usage share falls below this fraction of a uniform share
-    # is replaced by a random batch latent (0 disables). Decay 0.8 as HVQ. On the synthetic data of
-    # tests/test_vq_tokenizers.py thresholds 0.05-0.2 differed within seed noise; 0 (off) collapsed
-    # HiST-AT to 4 of 64 / 3 of 16 codes and doubled its reconstruction error.
+    # is replaced by a random batch latent (0 disables), so that the codebook stays in use: without it
+    # HiST-AT's codebooks collapse to a few codes. Decay 0.8 as HVQ (evidence: docs/tokenizers.md).
     dead_code_threshold: float = 0.1
     ema_decay: float = 0.8
 

@@ -6,8 +6,8 @@ the one tokenizer setting that is a sequence length: see :mod:`~lerobot_histat.t
 1. normalise each dimension so that its 1st/99th percentiles, fitted on the training actions, map to
    -1 / +1. Values beyond are *not* clipped: FAST normalises with quantiles and its processor
    (``physical-intelligence/fast``, ``processing_action_tokenizer.py``) transforms whatever it is
-   given; clipping the ~2% of values outside the range tripled the round-trip error of smooth
-   trajectories (``tests/test_discrete_tokenizers.py``);
+   given; clipping the ~2% of values outside the range would raise the round-trip error of smooth
+   trajectories (``tests/test_discrete_tokenizers.py``; docs/tokenizers.md);
 2. DCT-II along time, orthonormal, per dimension (the matrix is ``scipy.fft.dct(eye, norm='ortho')``,
    applied as a matmul so a batch costs one GEMM);
 3. multiply by ``scale`` (10) and round to integers;
@@ -258,7 +258,7 @@ class FASTTokenizer(ActionTokenizer):
         """Coefficients ``(B, T, S, D)`` -> padded BPE ids ``(B, T, max_tokens)`` long (-1 = padding)."""
         b, t = q.shape[:2]
         strings = self._to_strings(q.reshape(b * t, -1).cpu().numpy())
-        # encode_batch_fast skips the character offsets we do not need (about a third faster).
+        # encode_batch_fast skips computing the character offsets, which we do not need.
         encode = getattr(self.bpe, "encode_batch_fast", self.bpe.encode_batch)
         encodings = encode(strings)
         lengths = np.fromiter((len(e.ids) for e in encodings), dtype=np.int64, count=len(encodings))

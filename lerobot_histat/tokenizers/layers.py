@@ -1,8 +1,9 @@
-"""Shared building blocks of the learned tokenizers: plain MLP builders, chunk positions and FLOP
-counting (loss bookkeeping is in :mod:`~lerobot_histat.tokenizers.losses`).
+"""Shared building blocks of the learned tokenizers: activations, plain MLP builders and chunk positions
+(loss bookkeeping is in :mod:`~lerobot_histat.tokenizers.losses`, FLOP counting in
+:mod:`~lerobot_histat.tokenizers.autoencoder`).
 
 Kept separate from the tokenizers so HiST-AT and its baselines (VQ-VAE, LipVQ-VAE, LFQ-VAE) use the
-very same encoder/decoder shapes and the same counting rule.
+very same encoder/decoder shapes. It imports no other tokenizer module, so any of them may import it.
 """
 
 from __future__ import annotations
@@ -49,15 +50,6 @@ def build_mlp(dims: Sequence[int], hidden_activation: str = "gelu",
         elif final_activation is not None:
             layers.append(activation(final_activation))
     return nn.Sequential(*layers)
-
-
-def matmul_macs(module: nn.Module) -> int:
-    """Multiply-adds per input row of every linear layer inside ``module`` (``nn.Linear`` and
-    :class:`~lerobot_histat.tokenizers.lipschitz.LipschitzLinear`)."""
-    from lerobot_histat.tokenizers.lipschitz import LipschitzLinear  # lipschitz.py imports this module
-
-    return sum(m.in_features * m.out_features for m in module.modules()
-               if isinstance(m, (nn.Linear, LipschitzLinear)))
 
 
 def chunk_positions(batch: int, seq: int, device: torch.device, dtype: torch.dtype) -> Tensor:

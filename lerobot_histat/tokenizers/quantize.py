@@ -148,7 +148,7 @@ class VectorQuantizer(nn.Module):
         with torch.no_grad():
             cb = self.codebook
             scores = torch.addmm(cb.pow(2).sum(1).neg().unsqueeze(0), x, cb.t(), alpha=2.0)
-            return scores.max(1).indices  # measured 2x faster than argmax(1) on CPU for K=64
+            return scores.max(1).indices  # faster than argmax(1) on CPU
 
     def lookup(self, indices: Tensor) -> Tensor:
         """Code vectors for indices (gradient -> codebook)."""

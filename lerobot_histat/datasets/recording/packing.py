@@ -6,10 +6,9 @@ module writes the same dataset with its data, episode metadata and videos packed
 
 LeRobot's ``aggregate_datasets`` would do it, but it appends each source file to the growing
 destination by rereading and rewriting it (data and episode table alike), so its cost per episode grows
-with the episode count: 800 PickCube episodes took it 681 s, this module 16 s, and 100 took 50 s vs 3 s
-(``benchmarks/compaction_speed.py``, lerobot 0.6.1). Here every source file is read once and every
-destination written once: data rows stream into a ``ParquetWriter`` (one row group per episode, as
-LeRobot writes them), and each packed mp4 is one ffmpeg concat of its sources. Frames,
+with the episode count (``benchmarks/compaction_speed.py`` times both). Here every source file is read
+once and every destination written once: data rows stream into a ``ParquetWriter`` (one row group per
+episode, as LeRobot writes them), and each packed mp4 is one ffmpeg concat of its sources. Frames,
 tasks, stats and global indices are unchanged; only the file each episode points to, and the offset of
 its video clips inside that file, are rewritten. Written against LeRobot's v3.0 layout;
 ``tests/test_record.py`` checks that the result equals ``aggregate_datasets``' on the installed LeRobot.

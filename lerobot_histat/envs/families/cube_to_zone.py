@@ -57,8 +57,8 @@ class TaskFamily:
     #: steps a demonstration goes on after the env's success (``lerobot-histat-record --after_success_steps``):
     #: the release and back-off, without which no policy learnt to let go
     after_success_steps: int = 0
-    #: prompt frames the policy reads (``--policy.max_prompt_steps``), chosen on validation seeds with the
-    #: demo's 3000 steps (``results/icl/table_validation_demo3000.md``); 0 = the policy's default
+    #: prompt frames the policy reads (``--policy.max_prompt_steps``), chosen on validation seeds
+    #: (docs/in_context.md); 0 = the policy's default
     max_prompt_steps: int = 0
 
     @classmethod

@@ -16,6 +16,7 @@ from lerobot_histat.policies.config_utils import (
     check_tokenizer_options,
     default_tokenizer,
     invalid_config,
+    normalize_every_input,
     sync_tokenizer_action_dim,
 )
 from lerobot_histat.policies.object_pointer import POINTER_SOURCES
@@ -55,7 +56,7 @@ class ICRTHistatConfig(PreTrainedConfig):
     Prompts are shared: the ``B`` query windows of a batch read ``ceil(B_task / queries_per_prompt)``
     prompts per task (other episodes of that task), each encoded once.
 
-    Args (why each default was chosen, with the measurements: ``results/learning_history.md``):
+    Args (why each default was chosen: docs/policies.md):
         n_obs_steps: observations per token; must be 1 (the query window is ``n_query_steps``).
         n_query_steps: query window N (steps) per training sample, and the longest query history a rollout
             keeps.
@@ -94,13 +95,12 @@ class ICRTHistatConfig(PreTrainedConfig):
             when training starts and saved with the checkpoint; not set by hand.
         object_pointer_label_weight: weight of the pointer's training cross-entropy against the objects the
             episode's task text names (``policies/object_pointer.py``: the action loss alone does not teach it
-            to point); 0 = trained by the action loss only. 0.1: at 1.0 the pointer learnt as fast but the
-            action loss lagged (CubeToZone training L1 0.48 at step 500 against 0.34 at step 400 with 0;
-            results/icl/train_icrt_pointer_*_log.txt).
+            to point); 0 = trained by the action loss only. 0.1 because at 1.0 the pointer learns no faster
+            and the action loss lags (evidence: docs/in_context.md).
         object_pointer_source: where the pick comes from: ``"decoder"`` (a linear map of the decoder state) or
             ``"prompt"`` (each member scored from its own features in the prompt's frames by a network shared
             across the group's members, so a held-out combination of members is picked like a trained one;
-            needs ``use_prompt``). ``policies/object_pointer.py``: the measurements behind both.
+            needs ``use_prompt``). ``policies/object_pointer.py``: why each (evidence: docs/in_context.md).
         use_prompt: False gives the BC-Transformer baseline (no prompt, same code path).
         max_prompt_steps, prompt_subsample: cap on prompt length; longer prompts are subsampled uniformly
             over the whole episode (``'uniform'``, keeps first and last frames) or cut to the first
@@ -141,14 +141,7 @@ class ICRTHistatConfig(PreTrainedConfig):
     chunk_size: int = 8
     n_action_steps: int = 4
 
-    normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {
-            "VISUAL": NormalizationMode.MEAN_STD,
-            "STATE": NormalizationMode.MEAN_STD,
-            "ENV": NormalizationMode.MEAN_STD,
-            "ACTION": NormalizationMode.MEAN_STD,
-        }
-    )
+    normalization_mapping: dict[str, NormalizationMode] = field(default_factory=normalize_every_input)
 
     # Decoder.
     d_model: int = 256
