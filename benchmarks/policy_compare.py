@@ -19,9 +19,10 @@ this script
    its seconds per step from LeRobot's log (``updt_s + data_s``, first log window skipped as warm-up),
    and the policy then trains ``round(M * 60 / sec_per_step)`` steps;
 2. runs ``lerobot-eval`` on the last checkpoint: ``--eval_episodes`` episodes (default 50) on the seeds
-   ``start_seed, start_seed + 1, ...`` (default 100000), identical for every run; with
-   ``--select_episodes K`` also on K episodes from ``--select_start_seed`` (a disjoint seed set) on
-   which each policy's learning rate is chosen;
+   ``start_seed, start_seed + 1, ...`` (default 100000, ``lerobot_histat.seeds``' validation range),
+   identical for every run; with ``--select_episodes K`` also on K episodes from ``--select_start_seed``
+   (a disjoint seed set, default 200000: the retired ``test_2026`` range) on which each policy's learning
+   rate is chosen;
 3. records success counts, 95% Wilson intervals, the exact commands, wall-clock of training and
    evaluation, and the training compute (``updt_s + data_s``) each run's own log reports.
 
@@ -70,6 +71,7 @@ from lerobot_histat.bench.compare_runs import (
     Calibration, Run, budget_steps, cached_calibration, calibrate, execute, utc_now,
 )
 from lerobot_histat.bench.machine import machine_info
+from lerobot_histat.seeds import first_seed
 
 logger = logging.getLogger("policy_compare")
 
@@ -234,12 +236,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="comma list of --policy.optimizer_lr values, each run for every policy")
     p.add_argument("--seed", type=int, default=1000, help="training seed (same for every run)")
     p.add_argument("--eval_episodes", type=int, default=50)
-    p.add_argument("--start_seed", type=int, default=100000,
-                   help="first evaluation seed (then +1 per episode)")
+    p.add_argument("--start_seed", type=int, default=first_seed("validation"),
+                   help="first evaluation seed (then +1 per episode; default: lerobot_histat.seeds' validation range)")
     p.add_argument("--select_episodes", type=int, default=0,
                    help="K > 0: choose each policy's lr on K episodes of other seeds (--select_start_seed), "
                         "report its result on the main seeds; 0: best on the main seeds (optimistic)")
-    p.add_argument("--select_start_seed", type=int, default=200000, help="first lr-selection seed")
+    # the seeds this benchmark's lr choices were made on from the start (a choice may use a retired range;
+    # a reported figure may not)
+    p.add_argument("--select_start_seed", type=int, default=first_seed("test_2026"),
+                   help="first lr-selection seed (default: lerobot_histat.seeds' retired test_2026 range, "
+                        "where this benchmark always chose)")
     p.add_argument("--eval_batch_size", type=int, default=10, help="parallel envs in lerobot-eval")
     p.add_argument("--env_type", default="maniskill", choices=sorted(DEFAULT_TASK))
     p.add_argument("--env_task", default=None, help="default: PickCube-v1 (maniskill), Lift (robosuite)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -10,12 +11,13 @@ from pathlib import Path
 def replace_atomically(path: Path, write: Callable[[Path], object]) -> None:
     """``write(tmp)`` a temporary file beside ``path``, fsync it, then rename it over ``path``.
 
-    The temporary file is named after ``path`` and this process (two writers never share one) and is
-    created by ``write`` itself, so it gets the usual umask mode (``mkstemp``'s 0600 would replace it).
+    The temporary file is named after ``path``, this process and this thread (two writers never share one,
+    threads of one process included: ``lerobot-histat-suite --parallel``) and is created by ``write``
+    itself, so it gets the usual umask mode (``mkstemp``'s 0600 would replace it).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     try:
         write(tmp)
         with open(tmp, "rb") as f:

@@ -346,6 +346,67 @@ def test_tokenizer_has_its_own_param_group(dataset):
     assert tiny_config("lipvq").tokenizer_lr == 1e-3 and tiny_config("lipvq").tokenizer_weight_decay == 1e-4
 
 
+# LeRobot ACT's own mapping (no ENV entry), written as a user passes it on the command line.
+ACT_MAPPING_CLI = '{"VISUAL":"MEAN_STD","STATE":"MEAN_STD","ACTION":"MEAN_STD"}'
+
+
+def _env_stats(dataset):
+    stats = dataset.meta.stats["observation.environment_state"]
+    return torch.as_tensor(stats["mean"]).float(), torch.as_tensor(stats["std"]).float()
+
+
+def test_environment_state_is_normalised_by_the_pre_processor(dataset, tmp_path):
+    """``observation.environment_state`` (FeatureType.ENV: object poses on state-only tasks) is mean/std
+    normalised by act_histat's pre-processor. LeRobot ACT's mapping has no ENV entry, and LeRobot's
+    normaliser passes a type the mapping does not name through raw (project issue 42)."""
+    from lerobot.configs import NormalizationMode
+    from lerobot.policies.act.configuration_act import ACTConfig
+
+    assert "ENV" not in ACTConfig().normalization_mapping  # the trap this default avoids
+    cfg = tiny_config()
+    assert cfg.normalization_mapping["ENV"] == NormalizationMode.MEAN_STD
+    assert {k: v for k, v in cfg.normalization_mapping.items() if k != "ENV"} == ACTConfig().normalization_mapping
+    _, pre, _ = _make(dataset)
+    raw = episode_frames(dataset, 1)[0]
+    mean, std = _env_stats(dataset)
+    assert not torch.allclose(mean, torch.zeros_like(mean), atol=0.1)  # raw and normalised differ here
+    got = pre(dict(raw))["observation.environment_state"]
+    want = (raw["observation.environment_state"].float() - mean) / (std + 1e-8)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_a_config_with_its_own_mapping_keeps_it_through_save_and_load(dataset, tmp_path):
+    """A run (or a checkpoint of an older version, whose config.json names ACT's mapping) that sets its own
+    ``normalization_mapping`` keeps it: the default applies only where the config says nothing."""
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_histat.policies.act_histat import ACTHistatPolicy
+
+    policy, pre, post = _make(dataset, normalization_mapping=ACT_MAPPING_CLI)
+    assert "ENV" not in policy.config.normalization_mapping
+    ckpt = tmp_path / "old_mapping"
+    policy.save_pretrained(ckpt)
+    pre.save_pretrained(ckpt)
+    post.save_pretrained(ckpt)
+    assert "ENV" not in json.loads((ckpt / "config.json").read_text())["normalization_mapping"]
+
+    cfg = PreTrainedConfig.from_pretrained(ckpt)
+    assert "ENV" not in cfg.normalization_mapping
+    loaded = ACTHistatPolicy.from_pretrained(ckpt, strict=True)
+    assert "ENV" not in loaded.config.normalization_mapping
+    pre2, _ = make_pre_post_processors(loaded.config, pretrained_path=str(ckpt))
+    raw = episode_frames(dataset, 1)[0]
+    torch.testing.assert_close(pre2(dict(raw))["observation.environment_state"],
+                               raw["observation.environment_state"].float())  # left raw, as it was trained
+
+    # a config.json without the field (hand-written) gets the new default
+    text = json.loads((ckpt / "config.json").read_text())
+    del text["normalization_mapping"]
+    (ckpt / "config.json").write_text(json.dumps(text))
+    assert "ENV" in PreTrainedConfig.from_pretrained(ckpt).normalization_mapping
+
+
 # ---------------------------------------------------------------------------------------------------
 # Bad input.
 # ---------------------------------------------------------------------------------------------------

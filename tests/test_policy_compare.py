@@ -15,7 +15,8 @@ import pytest
 from benchmarks import policy_compare as pc
 from lerobot_histat.bench import compare_report, compare_runs
 from lerobot_histat.bench.machine import machine_info
-from lerobot_histat.bench.stats import wilson
+from lerobot_histat.metrics.stats import wilson
+from lerobot_histat.seeds import first_seed
 
 REPO_ID = "local/pc_test"
 
@@ -187,8 +188,9 @@ def test_env_and_selection_options_reach_both_clis(dataset, icrt_args, tmp_path,
     for cmd in (train, ev, select):
         assert (_opt(cmd, "--env.type"), _opt(cmd, "--env.task"), _opt(cmd, "--env.robot"),
                 _opt(cmd, "--env.obs_type")) == ("robosuite", "Lift", "UR5e", "state")
-    assert (_opt(ev, "--seed"), _opt(ev, "--eval.n_episodes")) == ("100000", "30")
-    assert (_opt(select, "--seed"), _opt(select, "--eval.n_episodes")) == ("200000", "20")
+    # the default seeds come from lerobot_histat.seeds (evaluation: validation; lr choice: the retired test_2026)
+    assert (_opt(ev, "--seed"), _opt(ev, "--eval.n_episodes")) == (str(first_seed("validation")), "30")
+    assert (_opt(select, "--seed"), _opt(select, "--eval.n_episodes")) == (str(first_seed("test_2026")), "20")
     assert _opt(select, "--output_dir").endswith("act_lr0.0001/select")
 
 
@@ -262,7 +264,8 @@ def test_finished_runs_are_reused_and_the_lr_is_chosen_on_the_selection_seeds(da
                                      "runs": done})
     assert "| act (cVAE) | 0.0003 | 5 | 1/4 | 25% | 5-70% |" in table  # chosen lr's MAIN-seed result
     assert "| act_histat + histat | 0.0001 | 5 | 2/4 | 50% |" in table
-    assert "chosen on 2 other episodes (seeds 200000..200001)" in table
+    s0 = first_seed("test_2026")
+    assert f"chosen on 2 other episodes (seeds {s0}..{s0 + 1})" in table
     assert "| act (cVAE) (chosen) | 0.0003 |" in table and "lerobot-train --policy.type=act_histat" in table
 
 

@@ -13,6 +13,8 @@ Nothing here imports a simulator: this module is imported when LeRobot discovers
 from __future__ import annotations
 
 import functools
+import json
+import os
 from typing import Any
 
 import gymnasium as gym
@@ -23,6 +25,10 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 from lerobot_histat.compat import EVAL_STEP_LIMIT_ATTRIBUTE
 
 OBS_TYPES = ("state", "pixels_agent_pos")
+#: when set, each episode that began with a seeded reset appends one JSON line to this file when it ends:
+#: ``{"seed", "success", "length", "task"}`` (success at any step, steps taken). lerobot-eval's
+#: eval_info.json keeps neither seeds nor lengths; the suite sets it for its evaluations.
+EPISODE_LOG_ENV = "LEROBOT_HISTAT_EPISODE_LOG"
 
 
 def check_choice(name: str, value: Any, choices) -> None:
@@ -156,8 +162,15 @@ class SimEnv(gym.Env):
     def step_limit(self) -> int:
         return getattr(self, EVAL_STEP_LIMIT_ATTRIBUTE)
 
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """gym's seeding; remembers the episode's seed for :data:`EPISODE_LOG_ENV` (subclasses call it first)."""
+        self._episode_seed = seed
+        return super().reset(seed=seed, options=options)
+
     def _start_episode(self) -> None:
         self._elapsed = 0
+        self._episode_success = False
+        self._episode_logged = False
 
     def _end_of_step(self, success: bool, failed: bool = False) -> tuple[bool, bool]:
         """Count the step; ``(terminated, truncated)``: success ends the episode when the config says so
@@ -165,4 +178,17 @@ class SimEnv(gym.Env):
         self._elapsed += 1
         terminated = (success and self.cfg.terminate_on_success) or failed
         truncated = self._elapsed >= self.step_limit and not terminated
+        self._episode_success = getattr(self, "_episode_success", False) or bool(success)
+        if terminated or truncated:
+            self._log_episode()
         return terminated, truncated
+
+    def _log_episode(self) -> None:
+        path, seed = os.environ.get(EPISODE_LOG_ENV), getattr(self, "_episode_seed", None)
+        if not path or seed is None or getattr(self, "_episode_logged", False):
+            return  # unseeded (an autoreset after the episode lerobot-eval counts) or not asked for
+        self._episode_logged = True
+        line = json.dumps({"seed": int(seed), "success": self._episode_success, "length": self._elapsed,
+                           "task": self.task})
+        with open(path, "a", encoding="utf-8") as f:  # one short append per episode: vector-env workers share it
+            f.write(line + "\n")

@@ -3,11 +3,19 @@
 Results come from files, never from log text: ``lerobot-eval``'s ``eval_info.json`` and the checkpoint
 folders ``lerobot-train`` writes. :func:`read_eval_info` fails loudly when a LeRobot upgrade changes that
 file's layout (``tests/test_suite.py`` runs it on a real ``lerobot-eval`` output).
+
+Per-episode outcomes: ``eval_info.json`` (LeRobot 0.6.1) lists each task's per-episode successes and
+returns in episode order, but neither seeds nor lengths. Seeds are LeRobot's own assignment (episode ``i``
+of a task is reset with ``--seed`` + ``i``: ``eval_policy`` seeds batch ``b`` with ``start + b * batch_size``
+onwards); lengths come from our envs, which append one line per seeded episode to the file named by
+``LEROBOT_HISTAT_EPISODE_LOG`` (:data:`lerobot_histat.envs.base.EPISODE_LOG_ENV`). :func:`eval_episodes`
+joins the two.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shlex
 import subprocess
@@ -15,6 +23,8 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+logger = logging.getLogger(__name__)
 
 
 def cli(name: str) -> str:
@@ -37,14 +47,15 @@ def offline_env(threads: int | None = None) -> dict[str, str]:
     return env
 
 
-def run_logged(cmd: list[str], log: Path, threads: int | None = None) -> float:
+def run_logged(cmd: list[str], log: Path, threads: int | None = None, extra_env: dict[str, str] | None = None) -> float:
     """Run ``cmd`` with its output in ``log``; its wall seconds, or a ``RuntimeError`` with the log's tail."""
     log.parent.mkdir(parents=True, exist_ok=True)
+    env = {**offline_env(threads), **(extra_env or {})}
     t0 = time.perf_counter()
     with open(log, "w") as f:
         f.write(f"$ {shlex.join(cmd)}\n")
         f.flush()
-        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=offline_env(threads), check=False).returncode
+        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, check=False).returncode
     wall = time.perf_counter() - t0
     if rc != 0:
         tail = log.read_text(errors="replace")[-3000:]
@@ -58,10 +69,16 @@ class EvalResult:
     episodes: int
     mean_sum_reward: float
     eval_seconds: float
+    #: per episode, in lerobot-eval's order (tasks one after the other): success and return
+    per_episode_success: tuple[bool, ...] = ()
+    per_episode_sum_reward: tuple[float, ...] = ()
+    #: episodes per task, in the same order
+    per_task_episodes: tuple[int, ...] = ()
 
 
 def read_eval_info(eval_dir: Path) -> EvalResult:
-    """Success count, episode count, mean return and time of one ``lerobot-eval`` output folder."""
+    """Success count, episode count, mean return, time and per-episode outcomes of one ``lerobot-eval``
+    output folder."""
     path = Path(eval_dir) / "eval_info.json"
     if not path.is_file():
         raise FileNotFoundError(f"lerobot-eval wrote no {path}")
@@ -69,6 +86,7 @@ def read_eval_info(eval_dir: Path) -> EvalResult:
     try:
         per_episode = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
         rewards = [float(r) for task in info["per_task"] for r in task["metrics"]["sum_rewards"]]
+        per_task = tuple(len(task["metrics"]["successes"]) for task in info["per_task"])
         overall = info["overall"]
         n, eval_s = int(overall["n_episodes"]), float(overall["eval_s"])
     except (KeyError, TypeError) as e:
@@ -76,7 +94,48 @@ def read_eval_info(eval_dir: Path) -> EvalResult:
                          "reads per_task[].metrics.successes/sum_rewards and overall.n_episodes/eval_s") from None
     if len(per_episode) != n:
         raise ValueError(f"{path}: {len(per_episode)} per-episode successes but overall.n_episodes={n}")
-    return EvalResult(sum(per_episode), n, sum(rewards) / max(len(rewards), 1), eval_s)
+    return EvalResult(sum(per_episode), n, sum(rewards) / max(len(rewards), 1), eval_s, tuple(per_episode),
+                      tuple(rewards), per_task)
+
+
+def read_episode_log(path: Path) -> dict[int, dict]:
+    """Seed -> ``{"seed", "success", "length", "task"}`` from an env episode log (first line per seed);
+    empty when the file is missing (an env type that does not write one)."""
+    out: dict[int, dict] = {}
+    path = Path(path)
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            if line.strip():
+                ep = json.loads(line)
+                out.setdefault(int(ep["seed"]), ep)
+    return out
+
+
+def eval_episodes(eval_dir: Path, start_seed: int, episode_log: Path | None = None, task: str | None = None) -> list[dict]:
+    """Each episode of one ``lerobot-eval`` folder: ``{"task", "seed", "success", "length", "sum_reward"}``.
+
+    ``success``/``sum_reward`` are eval_info.json's (what the counts pool); ``seed`` is ``start_seed`` + the
+    episode's index within its task, as lerobot-eval assigns them; ``length`` (env steps until the episode
+    ended: success, failure or the step limit) is the env log's, None where it has no line for the seed or
+    where the log's success disagrees with eval_info.json's (then the join is not trusted; a warning says so).
+    """
+    r = read_eval_info(eval_dir)
+    log = read_episode_log(episode_log) if episode_log else {}
+    episodes, i = [], 0
+    for n_task in r.per_task_episodes:
+        for j in range(n_task):
+            seed = start_seed + j
+            logged = log.get(seed)
+            if logged is not None and bool(logged["success"]) != r.per_episode_success[i]:
+                logger.warning("%s: episode %d (seed %d) succeeded %s in eval_info.json but %s in %s; its length "
+                               "is not recorded", eval_dir, i, seed, r.per_episode_success[i], logged["success"],
+                               episode_log)
+                logged = None
+            episodes.append({"task": task, "seed": seed, "success": r.per_episode_success[i],
+                             "length": None if logged is None else int(logged["length"]),
+                             "sum_reward": r.per_episode_sum_reward[i]})
+            i += 1
+    return episodes
 
 
 def last_checkpoint(train_dir: Path) -> Path | None:

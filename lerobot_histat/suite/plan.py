@@ -13,7 +13,7 @@ import json
 from dataclasses import dataclass
 
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
-from lerobot_histat.suite.profiles import Profile
+from lerobot_histat.suite.profiles import Profile, act_lr
 from lerobot_histat.tokenizers.histat import HiSTATConfig
 
 TOKENIZERS = ("mlp", "bin", "fast", "vq", "lfq", "lipvq", "histat")  # the paper's column order
@@ -30,9 +30,25 @@ class Task:
     #: the in-context family: trained on its training pairs, evaluated per pair with prompts
     family: bool = False
 
+    @property
+    def env_type(self) -> str:
+        """The LeRobot env type (``--env.type``) the task runs in: ``maniskill`` or ``robosuite``."""
+        return next(a.split("=", 1)[1] for a in self.env_args if a.startswith("--env.type="))
+
+    def env_args_for(self, profile: Profile) -> tuple[str, ...]:
+        """``env_args`` with the profile's physics pinned, as recording and lerobot-eval get them: ManiSkill's
+        ``--env.sim_backend`` (:attr:`Profile.sim_backend`); robosuite has no such option."""
+        if self.env_type == "maniskill" and profile.sim_backend:
+            return (*self.env_args, f"--env.sim_backend={profile.sim_backend}")
+        return self.env_args
+
 
 TASKS: dict[str, Task] = {
     "PickCube": Task("PickCube", ("--env.type=maniskill", "--env.task=PickCube-v1", "--env.obs_type=state")),
+    # the paper's other two ManiSkill tasks, recorded as PickCube is (each task has its own dataset, so
+    # StackCube's 14 environment_state values against the others' 10 never meet in one)
+    "PushCube": Task("PushCube", ("--env.type=maniskill", "--env.task=PushCube-v1", "--env.obs_type=state")),
+    "StackCube": Task("StackCube", ("--env.type=maniskill", "--env.task=StackCube-v1", "--env.obs_type=state")),
     "Lift-UR5e": Task("Lift-UR5e", ("--env.type=robosuite", "--env.task=Lift", "--env.robot=UR5e",
                                     "--env.obs_type=state")),
     "CubeToZone": Task("CubeToZone", ("--env.type=maniskill", "--env.obs_type=state"), family=True),
@@ -46,7 +62,8 @@ class Config:
     args: tuple[str, ...] = ()
     #: tokenizer whose trained latents the smoothness table scores (None: no tokenizer to score)
     tokenizer: str | None = None
-    #: ACT chunking options replacing the profile's (the ACT search's grid points); None = the profile's
+    #: ACT lr and chunking options replacing the profile's ACT recipe (the ACT search's grid points);
+    #: None = the profile's
     act_args: tuple[str, ...] | None = None
 
     @property
@@ -69,33 +86,45 @@ def act_histat(tok: str) -> Config:
     return Config(f"ACT + {TOKENIZER_LABELS[tok]}", "act_histat", (f"--policy.tokenizer.type={tok}",), tokenizer=tok)
 
 
+#: LeRobot ACT's normalisation with ENV added, passed as a user passes it on the command line. ACT's own
+#: mapping names VISUAL, STATE and ACTION only, and LeRobot's normaliser leaves any other feature type raw:
+#: without this ``observation.environment_state`` (the cube and goal poses, in metres) reaches ACT
+#: unnormalised (issue 42). act_histat's default mapping has the ENV entry, so its runs need no option.
+ACT_NORMALIZATION = ('--policy.normalization_mapping='
+                     '{"VISUAL":"MEAN_STD","STATE":"MEAN_STD","ENV":"MEAN_STD","ACTION":"MEAN_STD"}')
+
 #: the ACT family's search grid (on validation seeds, one training seed): LeRobot's lr and two around our
-#: policy's, each with ACT's documented chunking (30 actions, temporal ensemble) and with plain chunks of 10
+#: policy's, each with ACT's documented chunking (30 actions, temporal ensemble), with the ``cpu`` profile's
+#: (8 actions, temporal ensemble; a PickCube demonstration is ~32 steps) and with plain chunks of 10
 ACT_SEARCH_LRS = ("1e-05", "0.0001", "0.0003")
 ACT_SEARCH_CHUNKING = {
     "chunk 30, temporal ensemble 0.01": ("--policy.chunk_size=30", "--policy.n_action_steps=1",
                                          "--policy.temporal_ensemble_coeff=0.01"),
+    "chunk 8, temporal ensemble 0.01": ("--policy.chunk_size=8", "--policy.n_action_steps=1",
+                                        "--policy.temporal_ensemble_coeff=0.01"),
     "chunk 10, 10 steps per call": ("--policy.chunk_size=10", "--policy.n_action_steps=10"),
 }
 
 
 def act_search_point(lr: str, chunking: str) -> Config:
-    # LeRobot's own lr is not passed: that point then trains exactly as the main table's LeRobot ACT does
-    lr_args = () if lr == "1e-05" else (f"--policy.optimizer_lr={lr}", f"--policy.optimizer_lr_backbone={lr}")
-    return Config(f"LeRobot ACT, lr {lr}, {chunking}", "act", lr_args, act_args=ACT_SEARCH_CHUNKING[chunking])
+    # the point's lr and chunking replace the profile's ACT recipe; the point equal to that recipe then
+    # trains exactly as the main table's LeRobot ACT does (one training, two run ids)
+    return Config(f"LeRobot ACT, lr {lr}, {chunking}", "act", (ACT_NORMALIZATION,),
+                  act_args=(*act_lr(lr), *ACT_SEARCH_CHUNKING[chunking]))
 
 
 BC_TRANSFORMER = Config("BC-Transformer", "icrt_histat", ("--policy.tokenizer.type=mlp", "--policy.use_prompt=false"))
-LEROBOT_ACT = Config("LeRobot ACT", "act")
+LEROBOT_ACT = Config("LeRobot ACT", "act", (ACT_NORMALIZATION,))
 
 #: table name -> (title, configurations, tasks)
 TABLES: dict[str, tuple[str, tuple[Config, ...], tuple[str, ...]]] = {
     "main": ("Tokenizers inside ICRT, and the policy baselines (the paper's main tables)",
-             (*(icrt(t) for t in TOKENIZERS), BC_TRANSFORMER, LEROBOT_ACT), ("PickCube", "CubeToZone")),
+             (*(icrt(t) for t in TOKENIZERS), BC_TRANSFORMER, LEROBOT_ACT),
+             ("PickCube", "PushCube", "StackCube", "CubeToZone")),
     # The control for act_histat's action-history input is ACT + MLP: the same executed-action history
     # through a continuous per-action embedding instead of a quantiser.
     "act": ("ACT + tokenizer in place of the cVAE encoder (the paper's ManiSkill table)",
-            (*(act_histat(t) for t in TOKENIZERS), LEROBOT_ACT), ("PickCube",)),
+            (*(act_histat(t) for t in TOKENIZERS), LEROBOT_ACT), ("PickCube", "PushCube", "StackCube")),
     "ablation": ("HiST-AT's components (Table IV)", (
         icrt("lipvq", name="LipVQ-VAE"),
         icrt("histat", "--policy.tokenizer.hierarchical=false", name="+ spatiotemporal reconstruction"),

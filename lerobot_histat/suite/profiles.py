@@ -25,7 +25,8 @@ class Profile:
     prompt_demos: int = 5
     #: options added to every run of a policy type (model size for ``tiny``)
     policy_args: dict[str, tuple[str, ...]] | None = None
-    #: options for the ACT family's chunking (LeRobot ACT and act_histat alike)
+    #: the ACT family's recipe, LeRobot ACT and act_histat alike: lr and chunking (an ``act_search`` grid
+    #: point replaces it with its own); () = ACT's own defaults
     act_args: tuple[str, ...] = ()
     #: recorder worker processes (0 = every core)
     record_workers: int = 0
@@ -39,13 +40,18 @@ class Profile:
     val_batches: int = 8
     #: training steps of a task that needs its own budget (every configuration of that task gets it)
     task_steps: dict[str, int] | None = None
+    #: ManiSkill's physics for recording and lerobot-eval of the maniskill tasks (``--env.sim_backend``;
+    #: robosuite has no such option). Pinned to the CPU's PhysX: the env's default, ``auto``, switches to
+    #: ``physx_cuda`` whenever torch sees a GPU, which would simulate a ``gpu`` profile's data and
+    #: evaluations with other physics than every CPU result. None = no option (the env's default)
+    sim_backend: str | None = "physx_cpu"
 
     def steps_for(self, task: str) -> int:
         return (self.task_steps or {}).get(task, self.steps)
 
     def args_for(self, policy_type: str, act_args: tuple[str, ...] | None = None) -> tuple[str, ...]:
         """Options the profile adds to a run of ``policy_type``; ``act_args`` (an ACT search point) replaces
-        the profile's own ACT chunking."""
+        the profile's own ACT recipe (lr and chunking)."""
         extra = (self.policy_args or {}).get(policy_type, ())
         chunking = self.act_args if act_args is None else act_args
         return (*extra, *(chunking if policy_type in ("act", "act_histat") else ()))
@@ -54,6 +60,21 @@ class Profile:
 _TINY_ICRT = ("--policy.d_model=32", "--policy.n_layers=1", "--policy.n_heads=2", "--policy.state_hidden_dim=32",
               "--policy.action_proj_hidden_dim=32", "--policy.head_hidden_dim=32", "--policy.max_prompt_steps=8",
               "--policy.n_query_steps=4", "--policy.scheduler_warmup_steps=1")
+
+
+def act_lr(lr: str) -> tuple[str, ...]:
+    """An ACT learning rate, for the transformer and the (camera) backbone alike: ACT's AdamW preset has no
+    warm-up or schedule, and its own lr (1e-5 for both) is sized for long training on real robots."""
+    return (f"--policy.optimizer_lr={lr}", f"--policy.optimizer_lr_backbone={lr}")
+
+
+#: the ``cpu`` profile's ACT family (LeRobot ACT and act_histat alike), issue 42: 256 wide with a 1024
+#: feed-forward (ACT's default 512 / 3200 with a 30-action chunk is 72.5 GFLOP per training step of batch 16,
+#: 4.7 GFLOP at this size with chunks of 8), chunks of 8 with ACT's temporal ensemble (a PickCube demonstration
+#: is ~32 steps long: a 30-action chunk is the whole episode) and lr 1e-4 instead of ACT's preset 1e-5
+CPU_ACT_SIZE = ("--policy.dim_model=256", "--policy.dim_feedforward=1024")
+CPU_ACT_RECIPE = (*act_lr("0.0001"), "--policy.chunk_size=8", "--policy.n_action_steps=1",
+                  "--policy.temporal_ensemble_coeff=0.01")
 _TINY_ACT = ("--policy.dim_model=32", "--policy.n_heads=2", "--policy.dim_feedforward=64",
              "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1")
 
@@ -63,18 +84,19 @@ PROFILES: dict[str, Profile] = {
                     policy_args={"icrt_histat": _TINY_ICRT, "act": _TINY_ACT, "act_histat": _TINY_ACT},
                     act_args=("--policy.chunk_size=8", "--policy.n_action_steps=8"),
                     val_demos=2, val_every=2, val_batches=1),
-    # 200 demonstrations and 1500 steps: PickCube's best configuration sits well below 100% there
-    # (the demo's 800 demonstrations and 2500 steps reach 92%), so differences can show.
+    # 200 demonstrations and 1500 steps: few enough that PickCube's best configuration stays well below
+    # 100% success, so differences between configurations can show (docs/suite.md).
     "cpu": Profile(name="cpu", demos=200, steps=1500, batch_size=16, eval_episodes=50, eval_batch_size=10,
-                   train_seeds=(1, 2, 3), act_args=("--policy.chunk_size=30", "--policy.n_action_steps=1",
-                                                    "--policy.temporal_ensemble_coeff=0.01"),
-                   val_demos=20, val_every=250,
+                   train_seeds=(1, 2, 3), policy_args={"act": CPU_ACT_SIZE, "act_histat": CPU_ACT_SIZE},
+                   act_args=CPU_ACT_RECIPE, val_demos=20, val_every=250,
                    # the in-context family's recipe (make demo-icl), frozen on validation seeds before any
-                   # suite run: 3000 steps with 16 prompt frames, ICRT + HiST-AT 50/54 and 49/51 there
+                   # suite run (docs/suite.md)
                    task_steps={"CubeToZone": 3000}),
     "gpu": Profile(name="gpu", demos=1000, steps=30_000, batch_size=64, eval_episodes=50, eval_batch_size=25,
                    train_seeds=(1, 2, 3), device="cuda", num_workers=8,
-                   act_args=("--policy.chunk_size=30", "--policy.n_action_steps=1",
+                   # ACT's documented recipe (its preset lr, written out so that the act_search point with
+                   # it trains as the main table's ACT does); not re-chosen since issue 42's fixes
+                   act_args=(*act_lr("1e-05"), "--policy.chunk_size=30", "--policy.n_action_steps=1",
                              "--policy.temporal_ensemble_coeff=0.01"),
                    val_demos=50, val_every=2500, val_batches=16),
 }

@@ -1,17 +1,25 @@
 """The suite's tables (markdown, one per paper table), its plot and the smoothness of trained tokenizers.
 
-Every figure is computed from the per-run JSONs under ``results/suite/<profile>/runs/``: a cell pools the
-test episodes of its finished training seeds (rate and 95% Wilson interval over all of them) and lists
-the per-seed rates; a cell with no finished run says "not run".
+Every figure is computed from the per-run JSONs under ``results/suite/<profile>/runs/`` (no checkpoint is
+needed): a cell pools the test episodes of its finished training seeds (rate and 95% Wilson interval over
+all of them) and lists the per-seed rates; a cell with no finished run says "not run". A cell pools runs of
+one seed range only (``lerobot_histat.seeds``): the range its table asks for when it has runs there, else the
+range most of its runs were evaluated on (a retired one, ``test_2026``, for JSONs written before the test
+range moved), and the table says which. Under each success table: Fisher's exact test on pooled counts,
+the exact McNemar test on the episodes two configurations share (same scene seed and training seed; runs
+with per-episode outcomes only) and the episodes per arm a 6-point gap would need.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
+from itertools import combinations
 from pathlib import Path
 
-from lerobot_histat.experts.evaluate import wilson_interval
+from lerobot_histat.metrics.stats import wilson_interval
+from lerobot_histat.seeds import RETIRED, describe, range_of
 from lerobot_histat.suite.plan import (CONVERGENCE_TOKENIZERS, DERIVED_TABLES, TABLES, TASKS, TOKENIZER_LABELS,
                                       Run, table_seeds)
 
@@ -25,27 +33,56 @@ def load_results(runs_dir: Path) -> dict[str, dict]:
     return {p.stem: json.loads(p.read_text()) for p in sorted(Path(runs_dir).glob("*.json"))}
 
 
+def seed_range_of(result: dict) -> str:
+    """The ``lerobot_histat.seeds`` range a run JSON's episodes came from: its ``eval_seed_range`` (format 2),
+    else the range of its evaluation commands' ``--seed`` values (older JSONs, written when ``test`` started
+    at 200000: those read ``test_2026``), else its ``eval_seeds``."""
+    if result.get("eval_seed_range"):
+        return result["eval_seed_range"]
+    starts = [int(a.split("=", 1)[1]) for c in result.get("columns", {}).values() for cmd in c.get("commands", [])
+              for a in cmd if a.startswith("--seed=")]
+    return range_of(starts) if starts else result.get("eval_seeds", "test")
+
+
 def columns_of(task: str) -> list[str]:
     return ["trained pairs", "held-out pairs"] if TASKS[task].family else ["task"]
 
 
 def cell(runs: list[Run], results: dict[str, dict], column: str) -> dict | None:
-    done = [results[r.run_id]["columns"][column] for r in runs if r.run_id in results]
-    if not done:
+    """The pooled result of ``runs`` (one configuration, task and planned seed range) in ``column``; runs of
+    one seed range only (see the module's doc), the others counted in ``not_pooled``. ``outcomes``: each
+    pooled episode's success by ``(training seed, task, scene seed)``, None when a pooled run has no
+    per-episode outcomes (JSONs before format 2)."""
+    by_range: dict[str, list[tuple[Run, dict]]] = {}
+    for r in runs:
+        if r.run_id in results:
+            by_range.setdefault(seed_range_of(results[r.run_id]), []).append((r, results[r.run_id]["columns"][column]))
+    if not by_range:
         return None
-    k, n = sum(c["successes"] for c in done), sum(c["episodes"] for c in done)
+    planned = runs[0].eval_seeds
+    use = planned if planned in by_range else max(by_range, key=lambda name: len(by_range[name]))
+    pooled = by_range[use]
+    k, n = sum(c["successes"] for _, c in pooled), sum(c["episodes"] for _, c in pooled)
     lo, hi = wilson_interval(k, n)
+    outcomes = None
+    if all("per_episode" in c for _, c in pooled):
+        outcomes = {(r.train_seed, e["task"], e["seed"]): bool(e["success"]) for r, c in pooled for e in c["per_episode"]}
     return {"successes": k, "episodes": n, "rate": k / n, "wilson95": (lo, hi),
-            "per_seed": [c["rate"] for c in done], "seeds_done": len(done), "seeds_planned": len(runs)}
+            "per_seed": [c["rate"] for _, c in pooled], "seeds_done": len(pooled), "seeds_planned": len(runs),
+            "seed_range": use, "not_pooled": {name: len(v) for name, v in by_range.items() if name != use},
+            "outcomes": outcomes}
 
 
-def _fmt(c: dict | None) -> str:
+def _fmt(c: dict | None, table_range: str | None = None) -> str:
+    """A cell's text; its seed range is named when it is not the table's (``table_range``)."""
     if c is None:
         return "not run"
     lo, hi = c["wilson95"]
     seeds = ", ".join(f"{100 * r:.0f}" for r in c["per_seed"])
     partial = "" if c["seeds_done"] == c["seeds_planned"] else f"; {c['seeds_done']}/{c['seeds_planned']} seeds"
-    return f"{100 * c['rate']:.1f}% ({100 * lo:.0f}-{100 * hi:.0f}) [{seeds}{partial}]"
+    other = "".join(f"; {k} on {name} not pooled" for name, k in sorted(c.get("not_pooled", {}).items()))
+    where = "" if table_range is None or c.get("seed_range", table_range) == table_range else f" on {c['seed_range']}"
+    return f"{100 * c['rate']:.1f}% ({100 * lo:.0f}-{100 * hi:.0f}){where} [{seeds}{partial}{other}]"
 
 
 def success_table(name: str, all_runs: list[Run], results: dict, profile) -> tuple[str, list[dict]]:
@@ -55,24 +92,31 @@ def success_table(name: str, all_runs: list[Run], results: dict, profile) -> tup
     own = ", ".join(f"{t} {profile.steps_for(t)}" for t in tasks if profile.steps_for(t) != profile.steps)
     steps = f"{profile.steps} ({own})" if own else f"{profile.steps}"
     per_pair = " (per training pair for the in-context family)" if any(TASKS[t].family for t in tasks) else ""
-    lines = [f"## {title}", "", f"Profile `{profile.name}`: {profile.demos} demonstrations per task{per_pair}, "
-             f"{steps} steps x batch {profile.batch_size}, {profile.eval_episodes} "
-             f"{episodes} episodes per seed and column, "
-             f"training seeds {list(seeds)}. Cell: success over all finished seeds' {episodes} episodes "
-             "(95% Wilson interval) [per-seed %].", "",
-             "| configuration | " + " | ".join(f"{t} {c}" if c != "task" else t for t, c in heads) + " |",
-             "|---|" + "---|" * len(heads)]
-    rows = []
+    grid, rows = [], []
     for config in configs:
         cells = []
         for task, col in heads:
             runs = [r for r in all_runs if r.config.args == config.args and r.config.policy_type == config.policy_type
                     and r.config.act_args == config.act_args and r.task == task and r.eval_seeds == episodes]
             c = cell(runs, results, col)
-            cells.append(_fmt(c))
+            cells.append(c)
             rows.append({"table": name, "configuration": config.name, "task": task, "column": col,
                          "seed_range": episodes, **(c or {})})
-        lines.append(f"| {config.name} | " + " | ".join(cells) + " |")
+        grid.append((config, cells))
+    # the range the table's figures come from: the planned one unless every finished cell is on another
+    used = {c["seed_range"] for _, cells in grid for c in cells if c}
+    table_range = used.pop() if len(used) == 1 else episodes
+    lines = [f"## {title}", "", f"Profile `{profile.name}`: {profile.demos} demonstrations per task{per_pair}, "
+             f"{steps} steps x batch {profile.batch_size}, {profile.eval_episodes} "
+             f"{table_range} episodes per seed and column, "
+             f"training seeds {list(seeds)}. Cell: success over all finished seeds' {table_range} episodes "
+             "(95% Wilson interval) [per-seed %].", ""]
+    for retired in sorted({c["seed_range"] for _, cells in grid for c in cells if c} & set(RETIRED)):
+        lines += [f"Seed range {describe(retired)}. Cells on it are not clean test figures.", ""]
+    lines += ["| configuration | " + " | ".join(f"{t} {c}" if c != "task" else t for t, c in heads) + " |",
+              "|---|" + "---|" * len(heads)]
+    for config, cells in grid:
+        lines.append(f"| {config.name} | " + " | ".join(_fmt(c, table_range) for c in cells) + " |")
     return "\n".join(lines) + "\n", rows
 
 
@@ -80,6 +124,26 @@ def _versus(p: float, a: dict, b: dict, counts: bool = False) -> str:
     def side(r):
         return f"{r['configuration']} {r['successes']}/{r['episodes']}" if counts else r["configuration"]
     return f"{side(a)} vs {side(b)} (p = {p:.2g})"
+
+
+def _holm(pvalues: list[float], alpha: float) -> int:
+    """How many of the (ascending) ``pvalues`` Holm's step-down keeps at ``alpha``."""
+    m, kept = len(pvalues), 0
+    while kept < m and pvalues[kept] <= alpha / (m - kept):
+        kept += 1
+    return kept
+
+
+def _by_column(rows: list[dict]) -> dict[tuple[str, str], list[dict]]:
+    columns: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        if r.get("episodes"):
+            columns.setdefault((r["task"], r["column"]), []).append(r)
+    return columns
+
+
+def _where(task: str, col: str) -> str:
+    return task if col == "task" else f"{task} {col}"
 
 
 def pairwise_differences(rows: list[dict], alpha: float = 0.05) -> str:
@@ -90,16 +154,10 @@ def pairwise_differences(rows: list[dict], alpha: float = 0.05) -> str:
     treats episodes of different training seeds as independent, which understates the seed-to-seed spread:
     a pair that survives is a candidate difference, not a settled one.
     """
-    from itertools import combinations
-
     from scipy.stats import fisher_exact
 
-    columns: dict[tuple[str, str], list[dict]] = {}
-    for r in rows:
-        if r.get("episodes"):
-            columns.setdefault((r["task"], r["column"]), []).append(r)
     lines = []
-    for (task, col), rs in columns.items():
+    for (task, col), rs in _by_column(rows).items():
         pairs = []
         for a, b in combinations(rs, 2):
             table = [[a["successes"], a["episodes"] - a["successes"]], [b["successes"], b["episodes"] - b["successes"]]]
@@ -107,10 +165,8 @@ def pairwise_differences(rows: list[dict], alpha: float = 0.05) -> str:
         if not pairs:
             continue
         pairs.sort(key=lambda t: t[0])
-        m, kept = len(pairs), 0
-        while kept < m and pairs[kept][0] <= alpha / (m - kept):  # Holm's step-down
-            kept += 1
-        where = task if col == "task" else f"{task} {col}"
+        m, kept = len(pairs), _holm([t[0] for t in pairs], alpha)
+        where = _where(task, col)
         differ = "; ".join(_versus(*pair) for pair in pairs[:kept])
         closest = f"; closest of the rest: {_versus(*pairs[kept], counts=True)}" if kept < m else ""
         lines.append(f"- {where}: {kept} of {m} pairs differ at {alpha} after Holm: {differ or 'none'}{closest}.")
@@ -118,6 +174,94 @@ def pairwise_differences(rows: list[dict], alpha: float = 0.05) -> str:
         return ""
     return ("Pairwise differences (Fisher's exact test on pooled episodes, two-sided, Holm-corrected per column; "
             "pooling ignores the seed-to-seed spread):\n\n" + "\n".join(lines) + "\n")
+
+
+def mcnemar(a: dict[tuple, bool], b: dict[tuple, bool]) -> tuple[int, int, int, float]:
+    """Exact McNemar test on the episodes both outcome maps hold: ``(a only, b only, shared, p)``, the two
+    discordant counts, the shared episodes and the two-sided binomial p on the discordant pairs (1 when
+    there are none)."""
+    from scipy.stats import binomtest
+
+    shared = a.keys() & b.keys()
+    a_only = sum(a[k] and not b[k] for k in shared)
+    b_only = sum(b[k] and not a[k] for k in shared)
+    p = float(binomtest(a_only, a_only + b_only, 0.5).pvalue) if a_only + b_only else 1.0
+    return a_only, b_only, len(shared), p
+
+
+def paired_differences(rows: list[dict], alpha: float = 0.05) -> str:
+    """The exact McNemar test for each pair of a column's configurations, on the episodes they share.
+
+    Every configuration of a column is evaluated on the same scenes (scene seeds) with the same training
+    seeds, so an episode of one pairs with the other's episode of the same (training seed, task, scene
+    seed): the test uses only the pairs where exactly one succeeded, which is more powerful than Fisher's
+    test on pooled counts when the scenes' difficulty varies. Holm-corrected over the column's testable
+    pairs; a pair with a side without per-episode outcomes (run JSONs before format 2) is not testable.
+    """
+    lines = []
+    for (task, col), rs in _by_column(rows).items():
+        if len(rs) < 2:
+            continue
+        pairs, untestable, unshared = [], 0, 0
+        for a, b in combinations(rs, 2):
+            if a.get("outcomes") is None or b.get("outcomes") is None:
+                untestable += 1
+                continue
+            a_only, b_only, shared, p = mcnemar(a["outcomes"], b["outcomes"])
+            if not shared:
+                unshared += 1
+                continue
+            pairs.append((p, a, b, a_only, b_only, shared))
+        where = _where(task, col)
+        if not pairs:
+            why = "no per-episode outcomes" if untestable else "no shared episodes"
+            lines.append(f"- {where}: n/a ({why}).")
+            continue
+        pairs.sort(key=lambda t: t[0])
+        m, kept = len(pairs), _holm([t[0] for t in pairs], alpha)
+
+        def show(t):
+            p, a, b, a_only, b_only, shared = t
+            return (f"{a['configuration']} vs {b['configuration']} ({a_only}:{b_only} discordant of {shared} "
+                    f"shared, p = {p:.2g})")
+        differ = "; ".join(show(t) for t in pairs[:kept])
+        closest = f"; closest of the rest: {show(pairs[kept])}" if kept < m else ""
+        left = "".join(f"; {k} pair{'s' if k != 1 else ''} n/a ({why})"
+                       for k, why in ((untestable, "no per-episode outcomes"), (unshared, "no shared episodes")) if k)
+        lines.append(f"- {where}: {kept} of {m} pairs differ at {alpha} after Holm: {differ or 'none'}{closest}{left}.")
+    if not lines:
+        return ""
+    return ("Paired differences (exact McNemar test: two-sided binomial test on the discordant episode pairs, "
+            "same scene seed and training seed; Holm-corrected per column):\n\n" + "\n".join(lines) + "\n")
+
+
+def episodes_per_arm(rate: float, gap: float = 0.06, power: float = 0.8, alpha: float = 0.05) -> int:
+    """Episodes per configuration a two-sided two-proportion z-test needs to detect ``rate`` vs ``rate`` +-
+    ``gap`` (the side towards 50%, the larger variance) with ``power`` at ``alpha`` (normal approximation,
+    pooled variance under the null)."""
+    from scipy.stats import norm
+
+    p1 = min(max(rate, 0.0), 1.0)
+    p2 = p1 + gap if p1 <= 0.5 else p1 - gap
+    pbar = (p1 + p2) / 2
+    z_a, z_b = norm.ppf(1 - alpha / 2), norm.ppf(power)
+    n = (z_a * math.sqrt(2 * pbar * (1 - pbar)) + z_b * math.sqrt(p1 * (1 - p1) + p2 * (1 - p2))) ** 2 / gap ** 2
+    return math.ceil(n)
+
+
+def sample_size_line(rows: list[dict], gap: float = 0.06, power: float = 0.8, alpha: float = 0.05) -> str:
+    """One line: per column, the pooled success rate of all its configurations and the episodes per arm
+    that would detect a ``gap`` there, beside the episodes a cell has."""
+    parts = []
+    for (task, col), rs in _by_column(rows).items():
+        k, n = sum(r["successes"] for r in rs), sum(r["episodes"] for r in rs)
+        parts.append(f"{_where(task, col)} at {100 * k / n:.1f}%: {episodes_per_arm(k / n, gap, power, alpha)} "
+                     f"(a cell has up to {max(r['episodes'] for r in rs)})")
+    if not parts:
+        return ""
+    return (f"Sample size: to detect a {100 * gap:.0f}-point gap at the observed rate (all configurations of the "
+            f"column pooled) with {100 * power:.0f}% power (two-proportion test, two-sided alpha {alpha}), each "
+            f"configuration needs about this many episodes: " + "; ".join(parts) + ".\n")
 
 
 def finished_main_runs(all_runs: list[Run], results: dict, tok: str, task: str) -> list[Run]:
@@ -265,8 +409,8 @@ def write_report(tables: list[str], all_runs: list[Run], results_dir: Path, prof
     for name in tables:
         if name in TABLES:
             md, r = success_table(name, all_runs, results, profile)
-            tests = pairwise_differences(r)
-            md += f"\n{tests}" if tests else ""
+            for extra in (pairwise_differences(r), paired_differences(r), sample_size_line(r)):
+                md += f"\n{extra}" if extra else ""
         elif name == "smoothness":
             md, r = smoothness_table(all_runs, results, score_of)
         elif name == "runtime":
@@ -280,5 +424,7 @@ def write_report(tables: list[str], all_runs: list[Run], results_dir: Path, prof
     if png:
         parts.append(f"![success per configuration]({png.name})\n")
     (out / "tables.md").write_text("\n".join(parts))
-    (out / "tables.json").write_text(json.dumps(rows, indent=1, default=str) + "\n")
+    # the per-episode outcomes stay in the run JSONs
+    kept = [{k: v for k, v in r.items() if k != "outcomes"} for r in rows]
+    (out / "tables.json").write_text(json.dumps(kept, indent=1, default=str) + "\n")
     return out / "tables.md"

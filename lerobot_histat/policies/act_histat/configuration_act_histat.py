@@ -12,20 +12,25 @@ the action encoder. What changes (see ``modeling_act_histat`` for the full "what
 - ``use_vae`` must stay False and ``kl_weight`` 0: there is no variational posterior and no KL term (the
   tokenizer's own losses take its place); ``--policy.type=act`` is the cVAE baseline;
 - ``detach_action_tokens``, ``tokenizer_lr``, ``tokenizer_weight_decay`` (new): as in LipVQ-VAE, the
-  tokenizer is trained by its own losses in its own AdamW param group (lr 1e-3, wd 1e-4).
+  tokenizer is trained by its own losses in its own AdamW param group (lr 1e-3, wd 1e-4);
+- ``normalization_mapping`` (new default): ACT's VISUAL/STATE/ACTION plus ``ENV`` (mean/std). LeRobot's
+  ``NormalizerProcessorStep`` leaves a feature type the mapping does not name unnormalised, so with ACT's
+  own mapping ``observation.environment_state`` (object and goal poses in metres on state-only tasks)
+  reaches the model raw (project issue 42). A config or checkpoint that sets its own mapping keeps it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from lerobot.configs import PreTrainedConfig
+from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.policies.act.configuration_act import ACTConfig
 
 from lerobot_histat.policies.config_utils import (
     check_tokenizer_options,
     default_tokenizer,
     invalid_config,
+    normalize_every_input,
     sync_tokenizer_action_dim,
 )
 from lerobot_histat.tokenizers.base import TokenizerConfig
@@ -51,11 +56,18 @@ class ACTHistatConfig(ACTConfig):
         tokenizer_lr, tokenizer_weight_decay: the tokenizer's AdamW param group (LipVQ-VAE: 1e-3, 1e-4).
         use_vae: must be False (kept only because ACT's model reads it).
         kl_weight: must be 0 (no KL term; the tokenizer's losses replace it).
+        normalization_mapping: as ACT's, with ``ENV`` (``observation.environment_state``) normalised to
+            mean/std too; ACT's own mapping has no ``ENV`` entry, which leaves that input raw.
     """
 
     # ACT builds its model without the cVAE encoder when use_vae is False; act_histat supplies z itself.
     use_vae: bool = False
     kl_weight: float = 0.0
+
+    # ACT's mapping + ENV: without an ENV entry LeRobot's normaliser passes observation.environment_state
+    # through unchanged (NormalizationMode.IDENTITY); adding it took LeRobot ACT on PickCube from 2/50 to
+    # 24/50 (issue 42).
+    normalization_mapping: dict[str, NormalizationMode] = field(default_factory=normalize_every_input)
 
     tokenizer: TokenizerConfig = field(default_factory=default_tokenizer)
     detach_action_tokens: bool = True
