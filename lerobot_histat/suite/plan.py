@@ -89,7 +89,7 @@ def act_histat(tok: str) -> Config:
 #: LeRobot ACT's normalisation with ENV added, passed as a user passes it on the command line. ACT's own
 #: mapping names VISUAL, STATE and ACTION only, and LeRobot's normaliser leaves any other feature type raw:
 #: without this ``observation.environment_state`` (the cube and goal poses, in metres) reaches ACT
-#: unnormalised (issue 42). act_histat's default mapping has the ENV entry, so its runs need no option.
+#: unnormalised (docs/policies.md#act-env). act_histat's default mapping has the ENV entry, so its runs need no option.
 ACT_NORMALIZATION = ('--policy.normalization_mapping='
                      '{"VISUAL":"MEAN_STD","STATE":"MEAN_STD","ENV":"MEAN_STD","ACTION":"MEAN_STD"}')
 

@@ -68,10 +68,10 @@ def act_lr(lr: str) -> tuple[str, ...]:
     return (f"--policy.optimizer_lr={lr}", f"--policy.optimizer_lr_backbone={lr}")
 
 
-#: the ``cpu`` profile's ACT family (LeRobot ACT and act_histat alike), issue 42: 256 wide with a 1024
-#: feed-forward (ACT's default 512 / 3200 with a 30-action chunk is 72.5 GFLOP per training step of batch 16,
-#: 4.7 GFLOP at this size with chunks of 8), chunks of 8 with ACT's temporal ensemble (a PickCube demonstration
-#: is ~32 steps long: a 30-action chunk is the whole episode) and lr 1e-4 instead of ACT's preset 1e-5
+#: the ``cpu`` profile's ACT family (LeRobot ACT and act_histat alike): 256 wide with a 1024 feed-forward
+#: (15x fewer FLOPs a step than ACT's default size with 30-action chunks), chunks of 8 with ACT's temporal
+#: ensemble (a PickCube demonstration is ~32 steps long) and lr 1e-4 instead of ACT's preset 1e-5
+#: (docs/policies.md#act-env)
 CPU_ACT_SIZE = ("--policy.dim_model=256", "--policy.dim_feedforward=1024")
 CPU_ACT_RECIPE = (*act_lr("0.0001"), "--policy.chunk_size=8", "--policy.n_action_steps=1",
                   "--policy.temporal_ensemble_coeff=0.01")
@@ -95,7 +95,7 @@ PROFILES: dict[str, Profile] = {
     "gpu": Profile(name="gpu", demos=1000, steps=30_000, batch_size=64, eval_episodes=50, eval_batch_size=25,
                    train_seeds=(1, 2, 3), device="cuda", num_workers=8,
                    # ACT's documented recipe (its preset lr, written out so that the act_search point with
-                   # it trains as the main table's ACT does); not re-chosen since issue 42's fixes
+                   # it trains as the main table's ACT does); not re-chosen since the env-state fix
                    act_args=(*act_lr("1e-05"), "--policy.chunk_size=30", "--policy.n_action_steps=1",
                              "--policy.temporal_ensemble_coeff=0.01"),
                    val_demos=50, val_every=2500, val_batches=16),

@@ -16,7 +16,7 @@ the action encoder. What changes (see ``modeling_act_histat`` for the full "what
 - ``normalization_mapping`` (new default): ACT's VISUAL/STATE/ACTION plus ``ENV`` (mean/std). LeRobot's
   ``NormalizerProcessorStep`` leaves a feature type the mapping does not name unnormalised, so with ACT's
   own mapping ``observation.environment_state`` (object and goal poses in metres on state-only tasks)
-  reaches the model raw (project issue 42). A config or checkpoint that sets its own mapping keeps it.
+  reaches the model raw (docs/policies.md#act-env). A config or checkpoint that sets its own mapping keeps it.
 """
 
 from __future__ import annotations
@@ -65,8 +65,7 @@ class ACTHistatConfig(ACTConfig):
     kl_weight: float = 0.0
 
     # ACT's mapping + ENV: without an ENV entry LeRobot's normaliser passes observation.environment_state
-    # through unchanged (NormalizationMode.IDENTITY); adding it took LeRobot ACT on PickCube from 2/50 to
-    # 24/50 (issue 42).
+    # through unchanged (NormalizationMode.IDENTITY); evidence: docs/policies.md#act-env.
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=normalize_every_input)
 
     tokenizer: TokenizerConfig = field(default_factory=default_tokenizer)
