@@ -125,11 +125,14 @@ TABLES: dict[str, tuple[str, tuple[Config, ...], tuple[str, ...]]] = {
     # through a continuous per-action embedding instead of a quantiser.
     "act": ("ACT + tokenizer in place of the cVAE encoder (the paper's ManiSkill table)",
             (*(act_histat(t) for t in TOKENIZERS), LEROBOT_ACT), ("PickCube", "PushCube", "StackCube")),
+    # The rows keep each tokenizer's own codebook (LipVQ-VAE 1024 codes, HiST-AT's Z 64 and A 16), as the
+    # paper's Table IV compares the methods; the names say so, since codebook size is then a second variable.
     "ablation": ("HiST-AT's components (Table IV)", (
-        icrt("lipvq", name="LipVQ-VAE"),
-        icrt("histat", "--policy.tokenizer.hierarchical=false", name="+ spatiotemporal reconstruction"),
-        icrt("histat", "--policy.tokenizer.temporal_reconstruction=false", name="+ hierarchical clustering"),
-        icrt("histat", name="+ both (HiST-AT)")), ("PickCube",)),
+        icrt("lipvq", name="LipVQ-VAE (1024 codes)"),
+        icrt("histat", "--policy.tokenizer.hierarchical=false", name="+ spatiotemporal reconstruction (64 codes)"),
+        icrt("histat", "--policy.tokenizer.temporal_reconstruction=false",
+             name="+ hierarchical clustering (64 -> 16 codes)"),
+        icrt("histat", name="+ both (HiST-AT, 64 -> 16 codes)")), ("PickCube",)),
     "act_search": ("LeRobot ACT's lr and chunking, chosen on validation seeds (the ACT rows then use the best)",
                    tuple(act_search_point(lr, c) for c in ACT_SEARCH_CHUNKING for lr in ACT_SEARCH_LRS),
                    ("PickCube",)),
