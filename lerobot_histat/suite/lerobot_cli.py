@@ -111,15 +111,17 @@ def read_episode_log(path: Path) -> dict[int, dict]:
     return out
 
 
-def eval_episodes(eval_dir: Path, start_seed: int, episode_log: Path | None = None, task: str | None = None) -> list[dict]:
+def eval_episodes(eval_dir: Path, start_seed: int, episode_log: Path | None = None, task: str | None = None,
+                  info: EvalResult | None = None) -> list[dict]:
     """Each episode of one ``lerobot-eval`` folder: ``{"task", "seed", "success", "length", "sum_reward"}``.
 
     ``success``/``sum_reward`` are eval_info.json's (what the counts pool); ``seed`` is ``start_seed`` + the
     episode's index within its task, as lerobot-eval assigns them; ``length`` (env steps until the episode
     ended: success, failure or the step limit) is the env log's, None where it has no line for the seed or
     where the log's success disagrees with eval_info.json's (then the join is not trusted; a warning says so).
+    ``info``: the folder's :func:`read_eval_info`, when the caller has read it already.
     """
-    r = read_eval_info(eval_dir)
+    r = info or read_eval_info(eval_dir)
     log = read_episode_log(episode_log) if episode_log else {}
     episodes, i = [], 0
     for n_task in r.per_task_episodes:

@@ -281,7 +281,8 @@ class Suite:
             cmd = [*base, *([f"--env.task={task}"] if task else []), f"--eval.n_episodes={n}",
                    f"--eval.batch_size={min(p.eval_batch_size, n)}", f"--output_dir={folder}", f"--seed={seed}"]
             run_logged(cmd, folder.with_suffix(".log"), extra_env={EPISODE_LOG_ENV: str(log)})
-            r, eps = read_eval_info(folder), eval_episodes(folder, seed, log, task)
+            r = read_eval_info(folder)
+            eps = eval_episodes(folder, seed, log, task, info=r)
             successes, episodes, eval_s = successes + r.successes, episodes + r.episodes, eval_s + r.eval_seconds
             commands.append(portable_command(cmd))
             per_episode += eps
