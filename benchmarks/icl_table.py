@@ -3,6 +3,9 @@
 Rows (each cell: at least ``--episodes`` episodes, spread evenly over the cell's pairs, 95% Wilson intervals):
   1. icrt_histat, prompt of the right pair          -> did the env's task
   2. icrt_histat, prompt of another pair            -> followed the prompt / did the env's task
+     (``other_prompt``: paired with row 1, the same rollout seeds and the same prompt draws, only the env's
+     pair differs; ``other_prompt_independent``: its own rollout seeds, disjoint from row 1's inside the same
+     range, ``independent_rollout_seeds``, and its own prompt draws, so it is evidence independent of row 1)
   3. BC-Transformer (use_prompt=false)              -> did the env's task (it cannot know the pair)
   4. oracle: the pair's one-hots in the observation -> did the env's task (trained pairs; the ceiling)
   5. replaying the prompt's actions open-loop       -> did the env's task (a floor)
@@ -10,13 +13,21 @@ Columns: trained pairs / held-out pairs (``lerobot_histat/envs/families/cube_to_
 from ``--prompt_root``, demonstrations recorded on seeds no training episode used (other layouts than the
 rollouts'), through the policy's public ``use_prompts``. Rollout seeds: the split's ``test`` range (or
 ``--seeds validation`` while choosing settings). Success is the simulator's (``info["placed"]``), see
-``lerobot_histat/metrics/prompt_following.py``.
+``lerobot_histat/metrics/prompt_following.py``: every row is judged by the FIRST pair placed (prompt's pair vs
+env's pair), and the policy is given the env's own task text (the prompt is picked by ``prompt_task``).
+
+``--full_length``: run every episode to the env's step limit (the env never ends it at success), not just to
+the first placement; each episode also records whether the prompt's pair (the env's for rows without a
+prompt) was placed at any step, the first step, and whether it is still placed at the last step, and each
+cell reports, of the episodes that placed it, the share still placed at the end (95% Wilson). Its cells go to
+``<work_dir>/<row>_<column>_full_length.json``, apart from the stop-at-first-placement ones.
 
 Resumable: each cell's outcomes go to ``<work_dir>/<row>_<column>.json`` as soon as they are measured, and a
 cell whose file exists is not rerun (delete it to measure again).
 
     python benchmarks/icl_table.py --checkpoint outputs/icl/train_icrt/checkpoints/last/pretrained_model \
         --prompt_root outputs/icl/data/prompts --work_dir outputs/icl/table --out results/icl/table.json
+    python benchmarks/icl_table.py ... --rows right_prompt,other_prompt_independent --full_length
 """
 
 from __future__ import annotations
@@ -36,6 +47,7 @@ from lerobot_histat.metrics.prompt_following import family_env_config as env_con
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
 from lerobot_histat.metrics.prompt_following import (
     EpisodeOutcome,
+    independent_rollout_seeds,
     other_pair,
     replay_prompts,
     run_prompted_episodes,
@@ -46,6 +58,7 @@ COLUMNS = {"trained": CUBE_TO_ZONE.train, "held_out": CUBE_TO_ZONE.held_out}
 ROWS = {
     "right_prompt": "icrt_histat, prompt of the right pair",
     "other_prompt": "icrt_histat, prompt of another pair",
+    "other_prompt_independent": "icrt_histat, prompt of another pair (own seeds and prompt draws)",
     "bc": "BC-Transformer (use_prompt=false)",
     "oracle": "oracle: the pair's id in the observation",
     "replay": "replaying the prompt's actions open-loop",
@@ -65,34 +78,55 @@ def parse_args(argv):
     p.add_argument("--episodes", type=int, default=50, help="episodes per cell (at least)")
     p.add_argument("--seeds", choices=("test", "validation"), default="test")
     p.add_argument("--batch_size", type=int, default=10)
+    p.add_argument("--full_length", action="store_true",
+                   help="run every episode to the env's full length (no stop at the first placement) and report, "
+                        "of the episodes that placed the prompt's pair, the share still placed at the end")
     p.add_argument("--work_dir", default="outputs/icl/table")
     p.add_argument("--out", default="results/icl/table.json")
     return p.parse_args(argv)
 
 
+#: rows whose rollouts must not share seeds (nor prompt draws) with the paired rows
+INDEPENDENT_ROWS = ("other_prompt_independent",)
+#: rows of the prompted checkpoint
+PROMPTED_ROWS = ("right_prompt", "other_prompt", "other_prompt_independent")
+
+
 def seeds_for(column: str, row: str, k: int, n: int, a) -> list[int]:
-    """Seeds of the k-th pair of a cell: from the split's range, the same for every row (paired rows)."""
+    """Seeds of the k-th pair of a cell: from the split's range, the same for every paired row; an independent
+    row's from the same range, disjoint from theirs (``independent_rollout_seeds``)."""
+    if row in INDEPENDENT_ROWS:
+        return independent_rollout_seeds(a.seeds, column != "trained", k, n)
     return CUBE_TO_ZONE.rollout_seeds(a.seeds, column != "trained", k, n)
+
+
+def cell_path(work: Path, row: str, column: str, full_length: bool) -> Path:
+    """Where a cell's outcomes are kept (full-length cells apart, so neither resumes from the other)."""
+    return work / f"{row}_{column}{'_full_length' if full_length else ''}.json"
 
 
 def measure_cell(row: str, column: str, a, models: dict, prompt_actions: dict) -> list[EpisodeOutcome]:
     pairs = COLUMNS[column]
     per_pair = -(-a.episodes // len(pairs))
     out: list[EpisodeOutcome] = []
+    full = bool(getattr(a, "full_length", False))
     for k, v in enumerate(pairs):
         seeds = seeds_for(column, row, k, per_pair, a)
         if row == "replay":
-            out += replay_prompts(env_config(), v.task, seeds, prompt_actions[v.task], v.task)
+            out += replay_prompts(env_config(), v.task, seeds, prompt_actions[v.task], v.task, full_length=full)
             continue
-        if row in ("right_prompt", "other_prompt"):
+        if row in PROMPTED_ROWS:
             policy, pre, post = models["icrt"]
-            # other_prompt: the prompt shows a pair of this column, the env is another pair (any of the nine)
+            # other_prompt*: the prompt shows a pair of this column, the env is another pair (any of the nine)
             env_v = v if row == "right_prompt" else other_pair(v, list(CUBE_TO_ZONE.variants.values()), k)
-            out += run_prompted_episodes(policy, pre, post, env_config(), env_v.task, seeds, v.task, a.batch_size)
+            # an independent row draws its prompts from its own stream (seeded by its own rollout seeds)
+            prompt_seed = seeds[0] if row in INDEPENDENT_ROWS else None
+            out += run_prompted_episodes(policy, pre, post, env_config(), env_v.task, seeds, v.task, a.batch_size,
+                                         full_length=full, prompt_seed=prompt_seed)
         else:
             policy, pre, post = models[row]
             out += run_prompted_episodes(policy, pre, post, env_config(row == "oracle"), v.task, seeds, None,
-                                         a.batch_size)
+                                         a.batch_size, full_length=full)
     return out
 
 
@@ -113,7 +147,16 @@ def prompt_demos(a) -> tuple[object, dict]:
 def markdown(cells: dict, a) -> str:
     def fmt(s: dict, key: str) -> str:
         r = s[key]
-        return f"{r['k']}/{s['n']} = {100 * r['rate']:.0f}% ({100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f}%)"
+        n = r.get("n", s["n"])
+        return f"{r['k']}/{n} = {100 * r['rate']:.0f}% ({100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f}%)"
+
+    def stays(s: dict) -> str:
+        if "still_done_at_end" not in s:
+            return ""
+        if not s["still_done_at_end"]["n"]:
+            return f"; placed the prompt's pair at some step 0/{s['n']} (none to stay done)"
+        return (f"; placed the prompt's pair at some step {s['completed_prompt_task']['k']}/{s['n']}, "
+                f"still placed at the end {fmt(s, 'still_done_at_end')}")
 
     lines = ["| row | trained pairs | held-out pairs |", "|---|---|---|"]
     for row, label in ROWS.items():
@@ -122,11 +165,11 @@ def markdown(cells: dict, a) -> str:
             s = cells.get(f"{row}_{col}")
             if s is None:
                 vals.append("not run")
-            elif row == "other_prompt":
+            elif row.startswith("other_prompt"):
                 vals.append(f"follows the prompt {fmt(s, 'followed_prompt')}; does the env's task "
-                            f"{fmt(s, 'did_env_task')}")
+                            f"{fmt(s, 'did_env_task')}{stays(s)}")
             else:
-                vals.append(fmt(s, "did_env_task"))
+                vals.append(fmt(s, "did_env_task") + stays(s))
         lines.append(f"| {label} | {vals[0]} | {vals[1]} |")
     return "\n".join(lines)
 
@@ -140,8 +183,7 @@ def main(argv=None) -> int:
     unknown = [r for r in rows if r not in ROWS]
     if unknown:
         raise SystemExit(f"unknown rows {unknown}; choose from {list(ROWS)}")
-    need = {"right_prompt": "checkpoint", "other_prompt": "checkpoint", "bc": "bc_checkpoint",
-            "oracle": "oracle_checkpoint"}
+    need = {**{r: "checkpoint" for r in PROMPTED_ROWS}, "bc": "bc_checkpoint", "oracle": "oracle_checkpoint"}
     rows = [r for r in rows if r not in need or getattr(a, need[r])]
     prompt_ds, prompt_actions = prompt_demos(a)
     models: dict = {}
@@ -160,7 +202,7 @@ def main(argv=None) -> int:
         for col in COLUMNS:
             if row == "oracle" and col == "held_out":
                 continue  # the oracle never saw a held-out pair's id
-            path = work / f"{row}_{col}.json"
+            path = cell_path(work, row, col, a.full_length)
             if not path.exists() and col not in measure_now:
                 continue
             if path.exists():
@@ -170,16 +212,22 @@ def main(argv=None) -> int:
                 outcomes = measure_cell(row, col, a, models, prompt_actions)
                 timing[f"{row}_{col}"] = time.perf_counter() - t0
                 path.write_text(json.dumps({"episodes": [o.__dict__ for o in outcomes],
-                                            "seconds": timing[f"{row}_{col}"]}, indent=0))
-            cells[f"{row}_{col}"] = summarise(outcomes)
-            print(f"{ROWS[row]:<45} {col:<9} {cells[f'{row}_{col}']['did_env_task']['k']}/{len(outcomes)} did the "
-                  f"env's task, {cells[f'{row}_{col}']['followed_prompt']['k']} followed the prompt", flush=True)
+                                            "seconds": timing[f"{row}_{col}"], "full_length": a.full_length,
+                                            "seeds": a.seeds}, indent=0))
+            cells[f"{row}_{col}"] = s = summarise(outcomes)
+            line = (f"{ROWS[row]:<45} {col:<9} {s['did_env_task']['k']}/{len(outcomes)} did the env's task, "
+                    f"{s['followed_prompt']['k']} followed the prompt")
+            if "still_done_at_end" in s:
+                line += (f", {s['completed_prompt_task']['k']} placed the prompt's pair, "
+                         f"{s['still_done_at_end']['k']} of them still at the end")
+            print(line, flush=True)
     table = markdown(cells, a)
     print("\n" + table)
     result = {
         "command": "python benchmarks/icl_table.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "machine": {"cpu": cpu_model(), "python": platform.python_version()},
-        "seeds": a.seeds, "split": {"train": CUBE_TO_ZONE.train_pairs, "held_out": CUBE_TO_ZONE.held_out_pairs},
+        "seeds": a.seeds, "full_length": a.full_length,
+        "split": {"train": CUBE_TO_ZONE.train_pairs, "held_out": CUBE_TO_ZONE.held_out_pairs},
         "checkpoints": {"icrt": a.checkpoint, "bc": a.bc_checkpoint, "oracle": a.oracle_checkpoint},
         "prompt_root": a.prompt_root, "cells": cells, "seconds_measured_now": timing, "markdown": table,
     }

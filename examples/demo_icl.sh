@@ -26,7 +26,12 @@ RECORD_WORKERS=${DEMO_ICL_RECORD_WORKERS:-0}  # 0 = every core
 BASELINES=${DEMO_ICL_BASELINES:-0}
 OUT=${DEMO_ICL_OUT:-outputs/demo_icl}
 EXTRA_TRAIN_ARGS=${DEMO_ICL_TRAIN_ARGS:-}
-POINTER=${DEMO_ICL_POINTER:-1}              # 1: the object pointer over the cubes and the zones (0: plain head)
+# POINTER=1 (default): the object pointer over the cubes and the zones, declared for this family (one token
+# per step). DEMO_ICL_POINTER=0 DEMO_ICL_TOKENS=entities: the policy's general path, a set of tokens per step,
+# one per object found from the feature names (nothing declared); at this budget it does not yet match the
+# pointer (docs/in_context.md, "The general path"). DEMO_ICL_POINTER=0 alone: ICRT's plain path.
+POINTER=${DEMO_ICL_POINTER:-1}
+TOKENS=${DEMO_ICL_TOKENS:-step}
 export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
 BIN=.venv/bin
@@ -104,12 +109,13 @@ if [ "$BASELINES" = 1 ]; then  # the same episodes, with the pair's one-hots in 
 fi
 done_stage record
 
-stage "2/4 train icrt_histat on the 6 training pairs, $STEPS steps, batch $BATCH"
-train "$OUT/train_icrt" "$OUT/data/train" local/icl_train "${POINTER_ARGS[@]}"
+stage "2/4 train icrt_histat on the 6 training pairs, $STEPS steps, batch $BATCH, observation tokens: $TOKENS"
+train "$OUT/train_icrt" "$OUT/data/train" local/icl_train --policy.observation_tokens="$TOKENS" "${POINTER_ARGS[@]}"
 if [ "$BASELINES" = 1 ]; then
-  train "$OUT/train_bc" "$OUT/data/train" local/icl_train --policy.use_prompt=false "${BASELINE_POINTER_ARGS[@]}"
+  train "$OUT/train_bc" "$OUT/data/train" local/icl_train --policy.use_prompt=false \
+    --policy.observation_tokens="$TOKENS" "${BASELINE_POINTER_ARGS[@]}"
   train "$OUT/train_oracle" "$OUT/data/train_oracle" local/icl_train_oracle --policy.use_prompt=false \
-    "${BASELINE_POINTER_ARGS[@]}"
+    --policy.observation_tokens="$TOKENS" "${BASELINE_POINTER_ARGS[@]}"
 fi
 done_stage train
 

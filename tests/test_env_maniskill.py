@@ -49,7 +49,8 @@ def test_features_follow_task_and_obs_type(task):
     state = ManiSkillEnvConfig(task=task)
     assert state.features["action"].shape == (7,)
     assert state.features["agent_pos"].shape == (AGENT_POS_DIM,)
-    env_dim = 48 if task.startswith("CubeToZone-") else 14 if task == "StackCube-v1" else 10
+    env_dim = (48 if task.startswith("CubeToZone-") else 30 if task.startswith("StackOrder-")
+               else 14 if task == "StackCube-v1" else 10)
     assert state.features["environment_state"].shape == (env_dim,)
     assert not any(k.startswith("pixels/") for k in state.features)
     assert state.episode_length == TASKS[task].default_episode_length

@@ -199,12 +199,14 @@ def _rollout(policy, pre, frames, starts):
     return torch.cat(actions), torch.cat(checks)
 
 
-@pytest.mark.parametrize("tok", ["histat", "fast"])
-def test_rollout_context_matches_training_windows(state_ds, tok):
+@pytest.mark.parametrize("tok, tokens", [("histat", "step"), ("fast", "step"), ("histat", "entities"),
+                                         ("fast", "entities")])
+def test_rollout_context_matches_training_windows(state_ds, tok, tokens):
     """Step-by-step select_action (KV cache, sliding window of n_query_steps) == a full recomputation of the
     same window as training builds it (prompt + the last steps), at every step -- also after the window
-    slid. The history then never exceeds what training windows hold."""
-    cfg = _cfg(tok, n_query_steps=4)
+    slid. The history then never exceeds what training windows hold. With one token per step and with a set
+    of observation tokens per step."""
+    cfg = _cfg(tok, n_query_steps=4, observation_tokens=tokens, max_seq_len=None)
     policy, pre, _ = _policy(state_ds, cfg)
     assert policy.model.tokenizer.is_fitted
     policy.eval()
@@ -218,13 +220,16 @@ def test_rollout_context_matches_training_windows(state_ds, tok):
         torch.testing.assert_close(actions, recomputed, atol=1e-5, rtol=0)
     else:  # chunk tokens: exact until a window cut hides actions older than the window
         torch.testing.assert_close(actions[:4], recomputed[:4], atol=1e-5, rtol=0)
-    assert policy.context.query.shape[1] <= 2 * cfg.n_query_steps - 1
+    S = policy.model.tokens_per_step
+    assert S == (2 if tokens == "step" else 4)  # entities: e0, e1, the robot, then the action
+    assert policy.context.query.shape[1] <= S * cfg.n_query_steps - 1
 
 
-def test_rollout_equals_training_forward_on_the_same_window(state_ds):
+@pytest.mark.parametrize("tokens", ["step", "entities"])
+def test_rollout_equals_training_forward_on_the_same_window(state_ds, tokens):
     """What a rollout computes at frame t (stateless path, same prompt, the dataset's own actions) equals
     forward()'s prediction for the training window that ends at t (its leading pad masked)."""
-    cfg = _cfg(n_query_steps=4, queries_per_prompt=1)
+    cfg = _cfg(n_query_steps=4, queries_per_prompt=1, observation_tokens=tokens, max_seq_len=None)
     policy, pre, _ = _policy(state_ds, cfg)
     policy.eval()
     frames = LeRobotDataset(state_ds.repo_id, root=state_ds.root)
@@ -250,8 +255,9 @@ def test_rollout_equals_training_forward_on_the_same_window(state_ds):
     torch.testing.assert_close(live, trained, atol=1e-5, rtol=0)
 
 
-def test_long_rollout_keeps_prompt_and_bounded_window(state_ds):
-    cfg = _cfg(n_query_steps=3)
+@pytest.mark.parametrize("tokens", ["step", "entities"])
+def test_long_rollout_keeps_prompt_and_bounded_window(state_ds, tokens):
+    cfg = _cfg(n_query_steps=3, observation_tokens=tokens, max_seq_len=None)
     policy, pre, _ = _policy(state_ds, cfg)
     frames = LeRobotDataset(state_ds.repo_id, root=state_ds.root)
     policy.reset()
@@ -262,7 +268,8 @@ def test_long_rollout_keeps_prompt_and_bounded_window(state_ds):
         P = ctx.cache.length - ctx.query.shape[1]
         if prompt_k is None:
             prompt_k = ctx.cache.k[0][:, :, :P].clone()
-        assert ctx.query.shape[1] <= 2 * cfg.n_query_steps - 1 and ctx.steps <= cfg.n_query_steps
+        S = policy.model.tokens_per_step
+        assert ctx.query.shape[1] <= S * cfg.n_query_steps - 1 and ctx.steps <= cfg.n_query_steps
         torch.testing.assert_close(ctx.cache.k[0][:, :, :P], prompt_k)  # the prompt is never re-encoded
 
 

@@ -6,7 +6,10 @@
 
 Tasks: PickCube-v1, PushCube-v1, StackCube-v1 (Panda arm), and the in-context family
 CubeToZone-<cube>-<zone>-v1 (``lerobot_histat/envs/families/cube_to_zone.py``: nine tasks that only a prompt
-tells apart; ``info["placed"]`` says which cube rests in which zone). Physics on the CPU (``physx_cpu``) unless
+tells apart; ``info["placed"]`` says which cube rests in which zone) and StackOrder-<bottom>-<middle>-<top>-v1
+(``lerobot_histat/envs/families/stack_order.py``: six tower orders; ``info["on"]`` says which cube rests on
+which, ``info["stage"]`` how many stages of the env's order are done). Physics on the CPU (``physx_cpu``)
+unless
 torch sees a GPU (``--env.sim_backend=auto``, the default). lerobot-eval reads the task text from the
 env's ``task_description`` attribute and the step limit from ``_max_episode_steps``.
 
@@ -28,7 +31,9 @@ Observation layout (all float32):
 * ``environment_state``: PickCube / PushCube (10) = cube position (3), cube quaternion (4, wxyz), goal
   position (3); StackCube (14) = red cube pose (7) then green cube pose (7); CubeToZone (48) = red, green,
   blue cube poses (7 each), yellow, purple, white zone centres (3 each), then the offsets from the TCP to
-  each cube and to each zone centre (3 each), the same layout for all nine tasks (``--env.task_in_state=true`` appends the task's cube and zone one-hots (6): the oracle baseline).
+  each cube and to each zone centre (3 each), the same layout for all nine tasks (``--env.task_in_state=true`` appends the task's cube and zone one-hots (6): the oracle baseline);
+  StackOrder (30) = red, green, blue cube poses (7 each), then the offsets from the TCP to each cube (3 each),
+  built by the scene itself (``task_in_state`` appends a cube one-hot per height, bottom first (9)).
 * ``pixels/<camera>``: uint8 HxWx3 RGB at ``observation_height x observation_width``.
 * ``pixels/<camera>_depth`` (when ``use_depth``): uint8 HxWx3, the camera's z-depth in metres mapped
   linearly from ``[0, depth_max_m]`` to ``[0, 255]`` (farther than ``depth_max_m`` saturates at 255) and
@@ -41,6 +46,7 @@ plugin, and importing ``mani_skill`` there would slow every ``lerobot-*`` comman
 
 from __future__ import annotations
 
+import importlib
 import logging
 from dataclasses import dataclass, field
 from typing import Any
@@ -53,6 +59,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot_histat.envs.base import OBS_TYPES, SimEnv, SimEnvConfigMixin, check_choice, name_list
 from lerobot_histat.envs.base import depth_to_uint8, import_simulator
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE, TaskVariant
+from lerobot_histat.envs.families.stack_order import STACK_ORDER, StackOrderVariant
 
 logger = logging.getLogger(__name__)
 
@@ -70,6 +77,14 @@ class ManiSkillTask:
     env_kwargs: tuple[tuple[str, str], ...] = ()
     #: the family variant (cube, zone) of a CubeToZone task, else None
     variant: TaskVariant | None = None
+    #: a family whose scene builds its own observation (``lerobot_environment_state()``,
+    #: ``lerobot_privileged_state()``): its variant, the module whose import registers ``env_id``, the
+    #: ``--env.task_in_state`` values with their names, and the ``evaluate()`` keys passed on in ``info``
+    scene_variant: StackOrderVariant | None = None
+    scene_module: str | None = None
+    task_one_hots: tuple[float, ...] = ()
+    task_one_hot_names: tuple[str, ...] = ()
+    info_keys: tuple[str, ...] = ()
 
 
 TASKS: dict[str, ManiSkillTask] = {
@@ -100,6 +115,15 @@ for _v in CUBE_TO_ZONE.variants.values():
     TASKS[_v.task] = ManiSkillTask(
         description=_v.description, state_blocks=CUBE_TO_ZONE_BLOCKS, default_episode_length=100,
         env_id="CubeToZone-v1", env_kwargs=(("cube", _v.cube), ("zone", _v.zone)), variant=_v,
+    )
+# The second family: six tower orders on one scene (lerobot_histat/envs/families/stack_order.py).
+for _s in STACK_ORDER.variants.values():
+    TASKS[_s.task] = ManiSkillTask(
+        description=_s.description, state_blocks=STACK_ORDER.state_blocks, default_episode_length=200,
+        env_id="StackOrder-v1", env_kwargs=tuple(zip(("bottom", "middle", "top"), _s.order)),
+        scene_variant=_s, scene_module="lerobot_histat.envs.families.stack_order_scene",
+        task_one_hots=tuple(float(x) for x in STACK_ORDER.one_hots(_s)),
+        task_one_hot_names=tuple(STACK_ORDER.one_hot_names), info_keys=("on", "stage", "stage_1", "stage_2"),
     )
 
 #: cameras of ManiSkill's tabletop tasks; "hand_camera" exists on the ``panda_wristcam`` robot, which we
@@ -194,8 +218,9 @@ class ManiSkillEnvConfig(SimEnvConfigMixin, EnvConfig):
     terminate_on_success: bool = True
     #: ManiSkill's initial joint noise (its default); 0 gives the same robot start every episode
     robot_init_qpos_noise: float = 0.02
-    #: CubeToZone only: append the task's cube and zone one-hots to environment_state (the oracle baseline:
-    #: the task in the observation). Off by default, so the task is said only by the prompt.
+    #: CubeToZone and StackOrder only: append the task's one-hots to environment_state (CubeToZone: cube and
+    #: zone; StackOrder: a cube per height; the oracle baseline: the task in the observation). Off by
+    #: default, so the task is said only by the prompt.
     task_in_state: bool = False
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
@@ -218,9 +243,9 @@ class ManiSkillEnvConfig(SimEnvConfigMixin, EnvConfig):
             raise ValueError(f"episode_length must be >= 0 (0 = task default), got {self.episode_length}")
         if self.episode_length == 0:
             self.episode_length = TASKS[self.task].default_episode_length
-        if self.task_in_state and TASKS[self.task].variant is None:
-            raise ValueError(f"--env.task_in_state=true is for the CubeToZone tasks (it adds their cube and zone "
-                             f"one-hots); task {self.task!r} has one task per scene already")
+        if self.task_in_state and TASKS[self.task].variant is None and not TASKS[self.task].task_one_hots:
+            raise ValueError(f"--env.task_in_state=true is for the CubeToZone and StackOrder tasks (it adds "
+                             f"their one-hots); task {self.task!r} has one task per scene already")
         self.declare_features(self.action_dim, AGENT_POS_DIM, self.env_state_dim)
 
     # -- derived facts ------------------------------------------------------------------------------
@@ -232,7 +257,10 @@ class ManiSkillEnvConfig(SimEnvConfigMixin, EnvConfig):
 
     @property
     def env_state_dim(self) -> int:
-        extra = len(CUBE_TO_ZONE.one_hot_names) if self.task_in_state else 0
+        extra = 0
+        if self.task_in_state:
+            t = TASKS[self.task]
+            extra = len(CUBE_TO_ZONE.one_hot_names) if t.variant is not None else len(t.task_one_hots)
         return sum(n for _, n in TASKS[self.task].state_blocks) + extra
 
     @property
@@ -304,7 +332,8 @@ class ManiSkillLeRobotEnv(SimEnv):
         self.environment_state_names = environment_state_names(cfg.task)
         self.variant = TASKS[cfg.task].variant
         if cfg.task_in_state:
-            self.environment_state_names += CUBE_TO_ZONE.one_hot_names
+            self.environment_state_names += (CUBE_TO_ZONE.one_hot_names if self.variant is not None
+                                             else list(TASKS[cfg.task].task_one_hot_names))
         self.action_names = action_names(cfg.control_mode)
 
     @staticmethod
@@ -312,6 +341,8 @@ class ManiSkillLeRobotEnv(SimEnv):
         import_simulator("mani_skill.envs", "mani-skill")  # registers the tasks with gymnasium
         if TASKS[cfg.task].variant is not None:
             import lerobot_histat.envs.families.cube_to_zone_scene  # noqa: F401  (registers CubeToZone-v1)
+        if TASKS[cfg.task].scene_module:
+            importlib.import_module(TASKS[cfg.task].scene_module)  # registers the family's env id
 
         kwargs = dict(cfg.gym_kwargs)
         kwargs["render_mode"] = render_mode
@@ -341,11 +372,19 @@ class ManiSkillLeRobotEnv(SimEnv):
         Keys: ``tcp_pos``, ``tcp_quat``, ``qpos`` (9), ``gripper_opening`` (finger gap, m), ``is_grasped``,
         ``cube_pos``, ``cube_quat``, ``cube_half_size``; PickCube/PushCube add ``goal_pos``; StackCube
         adds ``target_cube_pos``, ``target_cube_quat``; CubeToZone: ``cube_*`` is the task's cube, ``goal_pos``
-        its zone's centre, and ``cube_poses (3, 7)``, ``zone_pos (3, 3)`` all objects (colour order).
+        its zone's centre, and ``cube_poses (3, 7)``, ``zone_pos (3, 3)`` all objects (colour order);
+        StackOrder: the robot's keys and ``cube_half_size``, then the scene's own (``cube_poses``, ``cubes_grasped``,
+        ``order``, ``on``: ``StackOrderEnv.lerobot_privileged_state``).
         """
         u = self.unwrapped_ms
         tcp = u.agent.tcp.pose
         qpos = _np(u.agent.robot.get_qpos()).astype(np.float32)
+        if TASKS[self.task].scene_variant is not None:  # the scene says what its expert reads (StackOrder)
+            out = {"tcp_pos": _np(tcp.p).astype(np.float32), "tcp_quat": _np(tcp.q).astype(np.float32),
+                   "qpos": qpos, "gripper_opening": np.float32(qpos[-2:].sum()),
+                   "cube_half_size": np.float32(0.02)}
+            out.update({k: _np(v) for k, v in u.lerobot_privileged_state().items()})
+            return out
         cube, other = self._objects()
         out = {
             "tcp_pos": _np(tcp.p).astype(np.float32),
@@ -384,6 +423,10 @@ class ManiSkillLeRobotEnv(SimEnv):
                          (s["cube_poses"][:, :3] - tcp).reshape(-1), (s["zone_pos"] - tcp).reshape(-1)]
             if self.cfg.task_in_state:
                 env_state.append(CUBE_TO_ZONE.one_hots(self.variant))
+        elif TASKS[self.task].scene_variant is not None:  # the scene builds its own state (StackOrder)
+            env_state = [_np(self.unwrapped_ms.lerobot_environment_state())]
+            if self.cfg.task_in_state:
+                env_state.append(np.asarray(TASKS[self.task].task_one_hots, np.float32))
         elif self.task == "StackCube-v1":
             env_state = [s["cube_pos"], s["cube_quat"], s["target_cube_pos"], s["target_cube_quat"]]
         else:
@@ -422,12 +465,14 @@ class ManiSkillLeRobotEnv(SimEnv):
         terminated, truncated = self._end_of_step(bool(info["is_success"]), failed)
         return self._observation(ms_obs), float(_np(reward)), terminated, truncated, info
 
-    @staticmethod
-    def _info(ms_info: dict) -> dict[str, Any]:
+    def _info(self, ms_info: dict) -> dict[str, Any]:
         success = bool(_np(ms_info["success"])) if "success" in ms_info else False
         info: dict[str, Any] = {"is_success": success}
         if "placed" in ms_info:  # CubeToZone: which cube rests in which zone (all nine pairs)
             info["placed"] = _np(ms_info["placed"]).astype(bool)
+        for key in TASKS[self.task].info_keys:  # a family scene's own keys (StackOrder: on, stage, ...)
+            if key in ms_info:
+                info[key] = _np(ms_info[key])
         return info
 
     def render(self) -> np.ndarray:

@@ -1,5 +1,5 @@
-"""Scripted experts for ManiSkill3 PickCube-v1, PushCube-v1, StackCube-v1 and the CubeToZone family (Panda,
-end-effector control).
+"""Scripted experts for ManiSkill3 PickCube-v1, PushCube-v1, StackCube-v1 and the CubeToZone and StackOrder
+families (Panda, end-effector control).
 
 Each expert is a small phase machine over way-points computed, every step, from
 ``env.privileged_state()`` (TCP pose, cube poses, goal), so it is closed-loop: a cube that slips or
@@ -218,7 +218,10 @@ class CarryAndPlaceExpert(ManiSkillCubeExpert):
         self.release_wait = int(rng.integers(3, 6))
 
     def act(self, env) -> np.ndarray:
-        s = env.privileged_state()
+        return self._act_on(env.privileged_state())
+
+    def _act_on(self, s: dict) -> np.ndarray:
+        """The action for privileged state ``s`` (``cube_*`` is the cube to move)."""
         if self.phase == "give_up":
             return self._hold(s, GRIPPER_OPEN)
         if self.phase not in ("release", "retreat"):
@@ -304,6 +307,57 @@ class CubeToZoneExpert(CarryAndPlaceExpert):
 
     def place_point(self, s: dict) -> np.ndarray:
         return np.array([*(s["goal_pos"][:2] + self.place_jitter), float(s["cube_half_size"]) + 0.002])
+
+
+def _stack_order_tasks() -> tuple[tuple[str, str], ...]:
+    from lerobot_histat.envs.families.stack_order import STACK_ORDER
+
+    return tuple(("maniskill", task) for task in STACK_ORDER.variants)
+
+
+@register_expert
+class StackOrderExpert(StackCubeExpert):
+    """StackOrder-<bottom>-<middle>-<top>-v1: pick the middle cube, set it on the bottom one, release, lift;
+    then pick the top cube, set it on the middle one, release, back off and rest.
+
+    Each stage is StackCube's carry-and-place with the stage's cube to move and the cube to stack it on taken
+    from the env's privileged state (``cube_poses``, ``order``). Stage 2 starts once the back-off after
+    stage 1 is done and the simulator sees the middle cube resting on the bottom one (``on``); if it is not (knocked
+    off), stage 1 starts again.
+    """
+
+    tasks = _stack_order_tasks()
+
+    def reset(self, env, rng: np.random.Generator) -> None:
+        super().reset(env, rng)
+        self.stage = 0
+        #: TCP height, above the cube stood on, the back-off between the stages rises to (then stage 2 starts)
+        self.between_height = float(rng.uniform(0.08, 0.11))
+
+    def _stage_state(self, s: dict) -> dict:
+        """``s`` with ``cube_*`` the cube this stage moves and ``target_cube_*`` the cube it goes on."""
+        bottom, middle, top = (int(i) for i in s["order"])
+        mover, support = (middle, bottom) if self.stage == 0 else (top, middle)
+        poses = s["cube_poses"]
+        return dict(s, cube_pos=poses[mover, :3], cube_quat=poses[mover, 3:],
+                    is_grasped=bool(s["cubes_grasped"][mover]), target_cube_pos=poses[support, :3], target_cube_quat=poses[support, 3:])
+
+    def retreat_height(self, s: dict) -> float:
+        if self.stage == 0:
+            return float(s["target_cube_pos"][2]) + self.between_height
+        return super().retreat_height(s)
+
+    def act(self, env) -> np.ndarray:
+        s = env.privileged_state()
+        if self.stage == 0 and self.phase == "retreat":
+            st = self._stage_state(s)
+            if st["tcp_pos"][2] > self.retreat_height(st) - 0.01:
+                bottom, middle, _ = (int(i) for i in s["order"])
+                if bool(s["on"][middle, bottom]):
+                    self.stage = 1
+                self._set_phase("approach")  # the next stage, or this one again
+                self.retries, self.yaw_target = 0, None
+        return self._act_on(self._stage_state(s))
 
 
 @register_expert

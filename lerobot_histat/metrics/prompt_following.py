@@ -13,6 +13,17 @@ bookkeeping differs (lerobot-eval keeps ``is_success`` alone).
 
 Two reference rows come without a policy: :func:`replay_prompts` executes a prompt demonstration's actions
 open-loop in a new layout (a floor: a policy must do better than copying its prompt).
+
+**Does it stay done?** With ``full_length=True`` an episode is not stopped at the first placement: it runs to
+the env's step limit (the env never ends it at success, ``terminate_on_success=False``), and the outcome also
+records whether the prompt's pair (the env's when there is no prompt) was placed at any step, the first step it
+was, and whether it is still placed at the last step; :func:`summarise` then reports, of the episodes that
+placed it, the share still placed at the end. A policy that undoes its work (picks the cube up again, knocks it
+out) is told from one that stays done, which the simulator's early stop hides.
+
+**Independent rows.** :func:`independent_rollout_seeds` gives rollout seeds disjoint from the family's own
+(:meth:`TaskFamily.rollout_seeds`, which every paired row shares), inside the same validation or test range, so
+that a row measured on them is evidence independent of the right-prompt row's.
 """
 
 from __future__ import annotations
@@ -25,12 +36,20 @@ import numpy as np
 import torch
 
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE, TaskVariant
-from lerobot_histat.metrics.stats import wilson_interval
+from lerobot_histat.metrics.stats import wilson, wilson_interval
+from lerobot_histat.seeds import seeds as range_seeds
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["EpisodeOutcome", "named_cube_to_zone_cm", "run_prompted_episodes", "replay_prompts", "summarise",
-           "other_pair"]
+           "other_pair", "independent_rollout_seeds", "track_episode"]
+
+#: :func:`independent_rollout_seeds`: offset into each column's block of its range (the trained pairs' block
+#: starts at 0, the held-out pairs' at 50000, as in ``TaskFamily.rollout_seeds``), and seeds per pair at most
+INDEPENDENT_OFFSET = 20_000
+SEEDS_PER_PAIR = 1_000
+#: the ranges rollouts may use (choices on validation, reported figures on test)
+ROLLOUT_RANGES = ("validation", "test")
 
 
 @dataclass
@@ -41,7 +60,18 @@ class EpisodeOutcome:
     prompt_task: str | None
     #: the first pair placed, as a task id, or None
     placed: str | None
+    #: steps until that first placement (the steps run when nothing was placed)
     steps: int
+    # -- set only when the episode ran to the env's full length (``full_length=True``); None otherwise --
+    full_length: bool = False
+    #: steps the episode ran (the env's step limit, unless the env ended it earlier, e.g. a failure)
+    steps_run: int | None = None
+    #: first step (1-based) at which the prompt's pair (the env's without a prompt) was placed, None if never
+    prompt_task_first_step: int | None = None
+    #: whether that pair is still placed at the last step
+    prompt_task_at_end: bool | None = None
+    #: every pair placed at the last step (task ids)
+    placed_at_end: list[str] | None = None
 
     @property
     def did_env_task(self) -> bool:
@@ -51,6 +81,16 @@ class EpisodeOutcome:
     def followed_prompt(self) -> bool:
         return self.prompt_task is not None and self.placed == self.prompt_task
 
+    @property
+    def judged_task(self) -> str:
+        """The pair "stays done" is judged by: the prompt's, or the env's when there is no prompt."""
+        return self.prompt_task if self.prompt_task is not None else self.env_task
+
+    @property
+    def completed_prompt_task(self) -> bool | None:
+        """Full-length episodes: the judged pair was placed at some step (None: not run to full length)."""
+        return self.prompt_task_first_step is not None if self.full_length else None
+
 
 def named_cube_to_zone_cm(state: np.ndarray, variant: TaskVariant) -> float:
     """Horizontal distance, in cm, from the variant's cube to its zone's centre in an ``environment_state``."""
@@ -59,6 +99,41 @@ def named_cube_to_zone_cm(state: np.ndarray, variant: TaskVariant) -> float:
     cube = state_block(state, variant.task, f"{variant.cube}_cube_pose")[:2]
     zone = state_block(state, variant.task, f"{variant.zone}_zone_pos")[:2]
     return round(100 * float(np.linalg.norm(cube - zone)), 2)
+
+
+def _pair_index(task: str) -> tuple[int, int]:
+    """(cube, zone) row and column of ``task`` in ``info["placed"]``."""
+    v = CUBE_TO_ZONE.variants[task]
+    return CUBE_TO_ZONE.cubes.index(v.cube), CUBE_TO_ZONE.zones.index(v.zone)
+
+
+def _placed_pairs(placed: np.ndarray) -> list[str]:
+    return [CUBE_TO_ZONE.variant(CUBE_TO_ZONE.cubes[c], CUBE_TO_ZONE.zones[z]).task for c, z in np.argwhere(placed)]
+
+
+def track_episode(placed_seq, env_task: str, prompt_task: str | None, seed: int = 0,
+                  full_length: bool = True) -> EpisodeOutcome:
+    """The outcome of one episode from its per-step ``info["placed"]`` (3 x 3 booleans, one per step run), as
+    the rollout loops score it: the first pair placed (and the step), and with ``full_length`` whether the
+    judged pair (the prompt's, else the env's) was placed at any step, the first such step, and at the last.
+    Without ``full_length`` the sequence is read up to the first placement only, as those loops stop there."""
+    ci, zi = _pair_index(prompt_task if prompt_task is not None else env_task)
+    first, steps, first_step, at_end, at_end_pairs, n = None, 0, None, None, None, 0
+    for n, placed in enumerate(placed_seq, start=1):
+        placed = np.asarray(placed, dtype=bool)
+        if first is None:
+            steps, first = n, _first_placed(placed)
+            if first is not None and not full_length:
+                break
+        if full_length:
+            at_end = bool(placed[ci, zi])
+            if at_end and first_step is None:
+                first_step = n
+            at_end_pairs = _placed_pairs(placed)
+    if not full_length:
+        return EpisodeOutcome(seed, env_task, prompt_task, first, steps)
+    return EpisodeOutcome(seed, env_task, prompt_task, first, steps, full_length=True, steps_run=n,
+                          prompt_task_first_step=first_step, prompt_task_at_end=at_end, placed_at_end=at_end_pairs)
 
 
 def _first_placed(placed: np.ndarray) -> str | None:
@@ -84,10 +159,17 @@ def _family_env_config(env_cfg, task: str):
 
 
 def run_prompted_episodes(policy, preprocessor, postprocessor, env_cfg, env_task: str, seeds: list[int],
-                          prompt_task: str | None = None, batch_size: int = 10) -> list[EpisodeOutcome]:
+                          prompt_task: str | None = None, batch_size: int = 10, full_length: bool = False,
+                          prompt_seed: int | None = None) -> list[EpisodeOutcome]:
     """Roll ``policy`` out on ``env_task`` from ``seeds`` (``batch_size`` envs at a time), prompted with a
     demonstration of ``prompt_task`` (the policy's active prompt library must hold one; None = the env's own
-    task text chooses, as in lerobot-eval). The oracle and BC baselines ignore the prompt."""
+    task text chooses, as in lerobot-eval). The oracle and BC baselines ignore the prompt. The policy is
+    always given the env's own task text (``observation["task"]``); ``prompt_task`` only picks the prompt.
+
+    ``full_length``: run every episode to the env's step limit instead of stopping at the first placement, and
+    record whether the prompt's pair stays placed (:func:`track_episode`). ``prompt_seed``: seed the policy's
+    prompt draws (``config.seed``, with ``prompt_sampling='random'``) with ``prompt_seed + i`` for the batch
+    starting at the ``i``-th seed, instead of the policy's own seed at every batch: a row's own draws."""
     from lerobot.envs.factory import make_env_pre_post_processors
     from lerobot.envs.utils import preprocess_observation
 
@@ -95,6 +177,7 @@ def run_prompted_episodes(policy, preprocessor, postprocessor, env_cfg, env_task
     env_pre, env_post = make_env_pre_post_processors(env_cfg=cfg, policy_cfg=policy.config)
     prompt_text = None if prompt_task is None else CUBE_TO_ZONE.variants[prompt_task].description
     old_prompt_task = policy.config.prompt_task
+    old_seed = getattr(policy.config, "seed", None)
     out: list[EpisodeOutcome] = []
     envs = [cfg.make_single_env(render_mode=None) for _ in range(min(batch_size, len(seeds)))]
     try:
@@ -103,9 +186,11 @@ def run_prompted_episodes(policy, preprocessor, postprocessor, env_cfg, env_task
             chunk = seeds[start:start + len(envs)]
             active = envs[:len(chunk)]
             obs = [e.reset(seed=s)[0] for e, s in zip(active, chunk, strict=True)]
+            if prompt_seed is not None:
+                policy.config.seed = int(prompt_seed) + start  # the prompt sampler reseeds from it on reset()
             policy.reset()
-            placed: list[str | None] = [None] * len(chunk)
-            steps = [0] * len(chunk)
+            history: list[list[np.ndarray]] = [[] for _ in chunk]  # info["placed"] of every step run
+            ended = np.zeros(len(chunk), dtype=bool)  # the env ended the episode (step limit, failure)
             done = np.zeros(len(chunk), dtype=bool)
             for t in range(cfg.episode_length):
                 batch = {k: np.stack([o[k] for o in obs]) for k in obs[0] if k != "pixels"}
@@ -118,27 +203,32 @@ def run_prompted_episodes(policy, preprocessor, postprocessor, env_cfg, env_task
                     action = policy.select_action(observation)
                 action = env_post({"action": postprocessor(action)})["action"].to("cpu").numpy()
                 for i, env in enumerate(active):
-                    o, _r, _term, _trunc, info = env.step(action[i])
+                    if ended[i]:
+                        continue
+                    o, _r, term, trunc, info = env.step(action[i])
                     obs[i] = o
-                    if not done[i]:
-                        steps[i] = t + 1
-                        placed[i] = _first_placed(info["placed"])
-                        done[i] = placed[i] is not None
-                if done.all():
+                    history[i].append(np.asarray(info["placed"], dtype=bool))
+                    done[i] |= bool(np.any(info["placed"]))
+                    ended[i] = term or trunc
+                if ended.all() or (done.all() and not full_length):
                     break
-            out += [EpisodeOutcome(s, env_task, prompt_task, p, n)
-                    for s, p, n in zip(chunk, placed, steps, strict=True)]
+            out += [track_episode(h, env_task, prompt_task, s, full_length)
+                    for s, h in zip(chunk, history, strict=True)]
     finally:
         policy.config.prompt_task = old_prompt_task
+        if prompt_seed is not None:
+            policy.config.seed = old_seed
         for e in envs:
             e.close()
     return out
 
 
 def replay_prompts(env_cfg, env_task: str, seeds: list[int], prompt_actions: list[np.ndarray],
-                   prompt_task: str) -> list[EpisodeOutcome]:
+                   prompt_task: str, full_length: bool = False) -> list[EpisodeOutcome]:
     """Execute prompt demonstrations' recorded actions open-loop on new layouts (seed ``seeds[i]`` replays
-    ``prompt_actions[i % len]``)."""
+    ``prompt_actions[i % len]``). ``full_length``: replay all of the demonstration's actions (up to the env's
+    step limit; a demonstration is shorter, so its episode ends with its last action) instead of stopping at
+    the first placement, and record whether the prompt's pair stays placed."""
     cfg = _family_env_config(env_cfg, env_task)
     env = cfg.make_single_env(render_mode=None)
     out = []
@@ -146,20 +236,27 @@ def replay_prompts(env_cfg, env_task: str, seeds: list[int], prompt_actions: lis
         for i, seed in enumerate(seeds):
             env.reset(seed=seed)
             actions = prompt_actions[i % len(prompt_actions)]
-            placed, n = None, 0
+            history = []
             for n in range(1, min(len(actions), cfg.episode_length) + 1):
-                _o, _r, _term, _trunc, info = env.step(actions[n - 1])
-                placed = _first_placed(info["placed"])
-                if placed is not None:
+                _o, _r, term, trunc, info = env.step(actions[n - 1])
+                history.append(np.asarray(info["placed"], dtype=bool))
+                if term or trunc or (not full_length and history[-1].any()):
                     break
-            out.append(EpisodeOutcome(seed, env_task, prompt_task, placed, n))
+            out.append(track_episode(history, env_task, prompt_task, seed, full_length))
     finally:
         env.close()
     return out
 
 
+def _share(k: int, n: int) -> dict:
+    return {"k": int(k), "n": int(n), "rate": k / n if n else 0.0, "ci95": list(wilson(k, n))}
+
+
 def summarise(outcomes: list[EpisodeOutcome]) -> dict:
-    """Counts and 95% Wilson intervals: env's task done, prompt followed, nothing placed."""
+    """Counts and 95% Wilson intervals: env's task done, prompt followed, nothing placed (by the first pair
+    placed). When episodes ran to full length also: ``completed_prompt_task`` (of those episodes, the ones that
+    placed the prompt's pair, the env's without a prompt, at some step), ``still_done_at_end`` (of THOSE, the
+    ones where it is still placed at the last step: the share that stays done) and the median first step."""
     n = len(outcomes)
     res: dict = {"n": n}
     for name, k in (("did_env_task", sum(o.did_env_task for o in outcomes)),
@@ -167,7 +264,32 @@ def summarise(outcomes: list[EpisodeOutcome]) -> dict:
                     ("placed_nothing", sum(o.placed is None for o in outcomes))):
         lo, hi = wilson_interval(k, n) if n else (0.0, 1.0)
         res[name] = {"k": k, "rate": k / n if n else 0.0, "ci95": [lo, hi]}
+    full = [o for o in outcomes if o.full_length]
+    if full:
+        completed = [o for o in full if o.completed_prompt_task]
+        res["full_length"] = len(full)
+        res["completed_prompt_task"] = _share(len(completed), len(full))
+        res["still_done_at_end"] = _share(sum(bool(o.prompt_task_at_end) for o in completed), len(completed))
+        res["first_completed_step_median"] = (float(np.median([o.prompt_task_first_step for o in completed]))
+                                              if completed else None)
     return res
+
+
+def independent_rollout_seeds(purpose: str, held_out: bool, k: int, n: int) -> list[int]:
+    """Seeds of ``n`` rollouts of the ``k``-th pair of a column for a row that must be independent of the paired
+    rows (:meth:`TaskFamily.rollout_seeds`: 1000 a pair from the start of the column's block, 0 trained, 50000
+    held-out): ``INDEPENDENT_OFFSET`` (20000) further into the same block of the same ``purpose`` range, 1000 a
+    pair. Disjoint from every paired row's seeds of either column with up to 1000 seeds a pair (20 pairs a
+    column), and never outside the range (``lerobot_histat.seeds.seeds`` refuses to spill)."""
+    if purpose not in ROLLOUT_RANGES:
+        raise ValueError(f"rollout seeds come from {ROLLOUT_RANGES}, not {purpose!r}")
+    if not 0 < n <= SEEDS_PER_PAIR or k < 0:
+        raise ValueError(f"{n} seeds for pair {k}: need 1-{SEEDS_PER_PAIR} seeds a pair and k >= 0")
+    block = 50_000 if held_out else 0
+    offset = block + INDEPENDENT_OFFSET + SEEDS_PER_PAIR * k
+    if offset + n > block + 50_000:
+        raise ValueError(f"pair {k} with {n} seeds leaves the column's block of the {purpose!r} range")
+    return range_seeds(purpose, n, offset)
 
 
 def other_pair(variant: TaskVariant, pool: list[TaskVariant], k: int) -> TaskVariant:

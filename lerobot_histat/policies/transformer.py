@@ -156,6 +156,9 @@ class Attention(nn.Module):
         self.proj = nn.Linear(cfg.d_model, cfg.d_model, bias=False)
         self.dropout = cfg.dropout
         self.resid_drop = nn.Dropout(cfg.dropout)
+        # Analysis only (benchmarks/icl_attention.py): keep the last query token's attention weights.
+        self.keep_attention = False
+        self.last_attention: Tensor | None = None  # (B, H, keys)
 
     def forward(self, x: Tensor, cos: Tensor, sin: Tensor, mask: Tensor | None, is_causal: bool,
                 cache: KVCache | None, layer: int) -> Tensor:
@@ -166,6 +169,11 @@ class Attention(nn.Module):
         if cache is not None:
             k, v = cache.append(layer, k, v)
         p = self.dropout if self.training else 0.0
+        if self.keep_attention:
+            att = torch.matmul(q[:, :, -1:], k.transpose(-2, -1)) * self.scale  # the last token sees every key
+            if mask is not None:
+                att = att + mask[..., -1:, :].to(q.dtype)
+            self.last_attention = att.softmax(-1)[:, :, 0].detach()
         if mask is None:  # fused kernels
             y = F.scaled_dot_product_attention(q, k, v, is_causal=is_causal, dropout_p=p)
         else:
@@ -297,29 +305,32 @@ class CausalDecoder(nn.Module):
 class RolloutContext:
     """Decoder context of a rollout: a prompt encoded once, then a sliding window of query steps.
 
-    Training shows the model query windows of at most ``window_steps`` steps (``[o, a]`` token pairs)
-    after the prompt. A rollout that appended every step forever would soon show it histories it never saw,
-    so: when the next tokens would make the window longer than ``2 * window_steps - 1`` tokens (the last
-    step's observation, without its action), the oldest steps are dropped -- half the window, or more if
+    Training shows the model query windows of at most ``window_steps`` steps (``tokens_per_step`` tokens
+    each: the observation's, then the action) after the prompt. A rollout that appended every step forever
+    would soon show it histories it never saw, so: when the next tokens would make the window longer than
+    ``tokens_per_step * window_steps - 1`` tokens (the last step's observation, without its action), the
+    oldest steps are dropped -- half the window, or more if
     needed -- and the kept steps are re-encoded after the prompt with contiguous positions. The result is
     then exactly what a training window starting at the oldest kept step gives (tested), and the re-encoding
     costs about one extra token per step on average. ``window_steps=1`` keeps no query history at all.
 
-    Tokens are appended in pairs aligned on steps: the first append after :meth:`start` is one observation
-    token; later appends are ``[previous action, observation]``.
+    Tokens are appended aligned on steps: the first append after :meth:`start` is one observation's tokens;
+    later appends are ``[previous action, observation]``.
     """
 
-    def __init__(self, decoder: CausalDecoder, window_steps: int):
+    def __init__(self, decoder: CausalDecoder, window_steps: int, tokens_per_step: int = 2):
         if window_steps < 1:
             raise ValueError(f"window_steps must be >= 1, got {window_steps}")
-        self.decoder, self.window_steps = decoder, window_steps
-        self.max_query_tokens = 2 * window_steps - 1
+        if tokens_per_step < 2:
+            raise ValueError(f"a step has at least an observation and an action token, got {tokens_per_step}")
+        self.decoder, self.window_steps, self.tokens_per_step = decoder, window_steps, tokens_per_step
+        self.max_query_tokens = tokens_per_step * window_steps - 1
         self.cache: KVCache | None = None
 
     @property
     def steps(self) -> int:
-        """Query steps (observation tokens) in the window."""
-        return (self.query.shape[1] + 1) // 2 if self.cache is not None else 0
+        """Query steps (observations) in the window."""
+        return (self.query.shape[1] + 1) // self.tokens_per_step if self.cache is not None else 0
 
     @property
     def batch_size(self) -> int | None:
@@ -355,12 +366,12 @@ class RolloutContext:
         return out
 
     def _drop_oldest(self, need: int) -> None:
-        """Drop whole steps (2 tokens) from the front of the window -- at least ``need`` tokens, at least
+        """Drop whole steps (``tokens_per_step`` tokens) from the front of the window -- at least ``need`` tokens, at least
         half the window -- and re-encode the rest after the prompt."""
-        q = self.query.shape[1]
-        steps = (q + 1) // 2  # the window starts with an observation token
-        drop_steps = min(steps, max(self.window_steps // 2, (need + 1) // 2))
-        kept = self.query[:, 2 * drop_steps:]
+        q, S = self.query.shape[1], self.tokens_per_step
+        steps = (q + 1) // S  # the window starts with an observation, ends with one (no action)
+        drop_steps = min(steps, max(self.window_steps // 2, -(-need // S)))
+        kept = self.query[:, S * drop_steps:]
         self.cache.keep(torch.arange(self._prefix_len, device=kept.device))
         self.query = kept[:, :0]
         if kept.shape[1]:

@@ -28,6 +28,8 @@ logger = logging.getLogger(__name__)
 OBS_STATE = "observation.state"
 OBS_ENV_STATE = "observation.environment_state"
 ACTION = "action"
+#: --policy.observation_tokens: one token per step, or a set of tokens per step (policies/entity_tokens.py)
+OBSERVATION_TOKENS = ("step", "entities")
 
 
 def _invalid(message: str) -> None:
@@ -68,8 +70,19 @@ class ICRTHistatConfig(PreTrainedConfig):
             scale is 768 / 12 / 12).
         ffn_hidden: SwiGLU hidden width; None = about 8/3 d_model, rounded up to a multiple of 64.
         dropout: dropout in the decoder's attention and feed-forward outputs.
-        max_seq_len: longest token sequence (2 tokens per step); configs whose
-            ``2 * (max_prompt_steps + n_query_steps)`` does not fit are refused.
+        max_seq_len: longest token sequence; None (default) = sized when the model is built, to
+            ``tokens per step * (max_prompt_steps + n_query_steps)`` and at least 256. A value that does not fit
+            is refused.
+        observation_tokens: ``"step"`` (default): one token per step, an MLP over the whole state vector and
+            pooled camera features. ``"entities"``: a set of tokens per step, one per entity of
+            ``observation.environment_state`` found from its feature names by one rule (no declaration per env),
+            one per cell of each camera's ResNet feature map, and the robot's token; see
+            ``policies/entity_tokens.py`` and docs/in_context.md.
+        entity_chunk_size: with ``"entities"`` and no usable feature names, the state is cut into chunks of
+            this many features (the log says which rule was chosen).
+        entity_layout, feature_names: filled from the dataset when the policy is built (the entities found and
+            the input features' names) and saved with the checkpoint; a prompt dataset whose names or their
+            order differ is refused.
         state_noise_std: Gaussian noise (normalised units) added to the state inputs in training; 0 = off.
         vision_backbone: camera encoder (``resnet18``; the only one built).
         pretrained_backbone_weights: path to a local ResNet-18 ``state_dict`` file (``.pt``/``.pth`` or
@@ -149,7 +162,7 @@ class ICRTHistatConfig(PreTrainedConfig):
     n_heads: int = 4
     ffn_hidden: int | None = None
     dropout: float = 0.0
-    max_seq_len: int = 256
+    max_seq_len: int | None = None
 
     # Observation encoder.
     state_noise_std: float = 0.0
@@ -170,6 +183,12 @@ class ICRTHistatConfig(PreTrainedConfig):
     object_pointer_index: list[list[list[int]]] | None = None
     object_pointer_label_weight: float = 0.1
     object_pointer_source: str = "decoder"
+
+    # Observation tokens (policies/entity_tokens.py).
+    observation_tokens: str = "step"
+    entity_chunk_size: int = 8
+    entity_layout: dict | None = None
+    feature_names: dict | None = None
 
     # Prompts.
     use_prompt: bool = True
@@ -206,8 +225,8 @@ class ICRTHistatConfig(PreTrainedConfig):
         if not 0.0 <= self.ema_decay < 1.0:
             _invalid(f"--policy.ema_decay must be in [0, 1), got {self.ema_decay}")
         for name in ("n_query_steps", "chunk_size", "n_action_steps", "max_prompt_steps", "max_seq_len",
-                     "queries_per_prompt", "prompt_library_episodes_per_task"):
-            if getattr(self, name) < 1:
+                     "queries_per_prompt", "prompt_library_episodes_per_task", "entity_chunk_size"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 _invalid(f"--policy.{name} must be >= 1, got {getattr(self, name)}")
         if self.n_action_steps > self.chunk_size:
             _invalid(
@@ -227,8 +246,12 @@ class ICRTHistatConfig(PreTrainedConfig):
                          "baseline reads no prompt); drop them, or use a policy trained with prompts")
         if not self.vision_backbone == "resnet18":
             _invalid(f"only vision_backbone='resnet18' is supported, got {self.vision_backbone!r}")
+        if self.observation_tokens not in OBSERVATION_TOKENS:
+            _invalid(f"--policy.observation_tokens must be one of {', '.join(OBSERVATION_TOKENS)}, "
+                     f"got {self.observation_tokens!r}")
+        # With entity tokens the tokens per step depend on the dataset: the model checks when it is built.
         need = 2 * ((self.max_prompt_steps if self.use_prompt else 0) + self.n_query_steps)
-        if need > self.max_seq_len:
+        if self.max_seq_len is not None and self.observation_tokens == "step" and need > self.max_seq_len:
             _invalid(
                 f"a training sequence has up to 2 * (max_prompt_steps + n_query_steps) = {need} tokens but "
                 f"max_seq_len={self.max_seq_len}; raise --policy.max_seq_len or lower --policy.max_prompt_steps"

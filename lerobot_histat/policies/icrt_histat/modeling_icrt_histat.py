@@ -49,7 +49,8 @@ from lerobot_histat.policies.icrt_histat.rollout import ChunkEnsembler, ICRTRoll
 from lerobot_histat.policies.config_utils import check_config_class, check_dataset_features
 from lerobot_histat.policies.model_card import build_model_card
 from lerobot_histat.policies.object_pointer import ObjectPointer, resolve_groups, task_labels
-from lerobot_histat.policies.observation_encoder import ObservationEncoder, mlp
+from lerobot_histat.policies.entity_tokens import EntityLayout, EntityTokenEncoder, find_entities
+from lerobot_histat.policies.observation_encoder import ObservationEncoder, mlp, resnet18_trunk
 from lerobot_histat.policies.tokenizer_setup import fit_if_needed, with_tokenizer_group
 from lerobot_histat.policies.transformer import CausalDecoder, DecoderConfig, RolloutContext
 from lerobot_histat.tokenizers.base import TokenizerOutput, make_tokenizer
@@ -64,6 +65,33 @@ def positions(valid: Tensor, start: Tensor | None = None) -> Tensor:
     return pos if start is None else pos + start[:, None]
 
 
+def make_observation_encoder(config: ICRTHistatConfig, state_keys: list[str], image_keys: list[str]) -> nn.Module:
+    """``--policy.observation_tokens``: ``"step"`` (one token per step: an MLP over the whole state, ResNet
+    features pooled) or ``"entities"`` (a set of tokens per step: ``policies/entity_tokens.py``)."""
+    if config.observation_tokens == "step":
+        return ObservationEncoder(
+            {k: config.input_features[k].shape[0] for k in state_keys},
+            {k: tuple(config.input_features[k].shape) for k in image_keys},
+            config.d_model, config.state_hidden_dim, config.image_feature_dim, config.backbone_group_norm,
+            config.pretrained_backbone_weights,
+        )
+    layout = None
+    if OBS_ENV_STATE in state_keys:
+        if config.entity_layout is None:
+            # No dataset names reached the config (a policy built without dataset_meta): the same rule on no
+            # names, which says what it chose.
+            config.entity_layout = find_entities(None, config.input_features[OBS_ENV_STATE].shape[0],
+                                                 config.entity_chunk_size).to_config()
+        layout = EntityLayout.from_config(config.entity_layout)
+    robot = OBS_STATE if OBS_STATE in state_keys else None
+    return EntityTokenEncoder(
+        OBS_ENV_STATE if layout is not None else None, layout, robot,
+        config.input_features[OBS_STATE].shape[0] if robot else 0,
+        {k: tuple(config.input_features[k].shape) for k in image_keys}, config.d_model, config.state_hidden_dim,
+        trunk_factory=lambda c: resnet18_trunk(c, config.backbone_group_norm, config.pretrained_backbone_weights),
+    )
+
+
 class ICRT(nn.Module):
     """Observation/action tokens -> causal decoder -> action chunks (see the module docstring)."""
 
@@ -74,12 +102,18 @@ class ICRT(nn.Module):
         self.image_keys = sorted(config.image_features)
         self.action_dim = config.action_feature.shape[0]
         self.chunk_len = config.tokenizer.min_seq_len  # L
-        self.obs_encoder = ObservationEncoder(
-            {k: config.input_features[k].shape[0] for k in self.state_keys},
-            {k: tuple(config.input_features[k].shape) for k in self.image_keys},
-            config.d_model, config.state_hidden_dim, config.image_feature_dim, config.backbone_group_norm,
-            config.pretrained_backbone_weights,
-        )
+        self.obs_encoder = make_observation_encoder(config, self.state_keys, self.image_keys)
+        # Tokens per step: the observation's (1, or one per entity / camera cell) and the action's.
+        self.obs_tokens = getattr(self.obs_encoder, "tokens_per_step", 1)
+        self.tokens_per_step = self.obs_tokens + 1
+        need = self.tokens_per_step * ((config.max_prompt_steps if config.use_prompt else 0) + config.n_query_steps)
+        if config.max_seq_len is None:
+            config.max_seq_len = max(need, 256)  # saved with the checkpoint (256: the earlier fixed default)
+        elif need > config.max_seq_len:
+            raise ValueError(
+                f"a training sequence has up to {self.tokens_per_step} tokens per step x (max_prompt_steps + "
+                f"n_query_steps) = {need} tokens but max_seq_len={config.max_seq_len}; raise --policy.max_seq_len "
+                "(or leave it unset: it is then sized to fit) or lower --policy.max_prompt_steps")
         self.tokenizer = make_tokenizer(config.tokenizer)
         self.action_proj = mlp(self.tokenizer.embedding_dim, config.action_proj_hidden_dim, config.d_model)
         self.decoder = CausalDecoder(DecoderConfig(
@@ -102,13 +136,15 @@ class ICRT(nn.Module):
 
     # -- tokens --------------------------------------------------------------------------------------
     def observation_tokens(self, obs: dict[str, Tensor], lead: int = 2) -> Tensor:
+        """Observations ``{key: (*lead, ...)}`` -> tokens ``(*lead, obs_tokens, D)``."""
         obs = {k: obs[k] for k in self.obs_encoder.keys}
         if self.training and self.config.state_noise_std > 0:
             # Robustness to the small state deviations a policy's own rollouts produce (noise in normalised
             # units on proprioception / object state; cameras untouched).
             for k in self.state_keys:
                 obs[k] = obs[k] + self.config.state_noise_std * torch.randn_like(obs[k])
-        return self.obs_encoder(obs, lead=lead)
+        tokens = self.obs_encoder(obs, lead=lead)
+        return tokens if tokens.ndim == lead + 2 else tokens.unsqueeze(-2)
 
     def action_tokens(self, actions: Tensor, n: int, timestamps: Tensor | None = None,
                       is_pad: Tensor | None = None, with_losses: bool = True
@@ -137,7 +173,7 @@ class ICRT(nn.Module):
         obs = self.observation_tokens(prompt)
         act, out = self.action_tokens(self.with_history(prompt[ACTION]), pad.shape[1],
                                       self.with_history(prompt["timestamps"]), self.with_history(pad), with_losses)
-        return interleave(obs, act), (~pad).repeat_interleave(2, dim=1), out
+        return interleave(obs, act), (~pad).repeat_interleave(self.tokens_per_step, dim=1), out
 
     # -- decoder -------------------------------------------------------------------------------------
     def forward(self, query: Tensor, query_valid: Tensor, prompt: Tensor | None = None,
@@ -220,6 +256,14 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         self.config = config
         if dataset_meta is not None:
             check_dataset_features(self.config, dataset_meta)
+            # The names the checkpoint reads its inputs by: a prompt dataset whose names or order differ is refused.
+            config.feature_names = {k: list(dataset_meta.features[k]["names"]) for k in (OBS_STATE, OBS_ENV_STATE)
+                                    if k in config.input_features and (dataset_meta.features.get(k) or {}).get("names")}
+            if config.observation_tokens == "entities" and OBS_ENV_STATE in config.input_features:
+                layout = find_entities((dataset_meta.features.get(OBS_ENV_STATE) or {}).get("names"),
+                                       config.input_features[OBS_ENV_STATE].shape[0], config.entity_chunk_size)
+                config.entity_layout = layout.to_config()
+                logger.info("observation tokens of %s: %s", OBS_ENV_STATE, layout.describe())
             if config.object_pointer_groups:
                 names = (dataset_meta.features.get(OBS_ENV_STATE) or {}).get("names")
                 config.object_pointer_index = resolve_groups(config.object_pointer_groups, names)
@@ -328,7 +372,7 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         q_act, q_out = m.action_tokens(actions[:, : L - 1 + N], N, None if ts is None else ts[:, : L - 1 + N],
                                        act_pad[:, : L - 1 + N])
         query = interleave(q_obs, q_act)[:, :-1]
-        query_valid = q_valid.repeat_interleave(2, dim=1)[:, :-1]
+        query_valid = q_valid.repeat_interleave(m.tokens_per_step, dim=1)[:, :-1]
         tok_outs = [(q_out, float(q_valid.sum()))]
 
         if cfg.use_prompt:
@@ -347,7 +391,7 @@ class ICRTHistatPolicy(PreTrainedPolicy):
                 p_logits = [logits[batch[PROMPT_INDEX]] for logits in p_logits]
         else:
             h, p_logits = m(query, query_valid), None
-        h_obs = h[:, ::2]  # decoder states at the query observation tokens (B, N, D)
+        h_obs = h[:, m.obs_tokens - 1:: m.tokens_per_step]  # at each step's last observation token (B, N, D)
         pred = m.chunks(h_obs, batch, p_logits)  # (B, N, C, A)
 
         # Targets: query step i -> actions i .. i+C-1 (after the L-1 history actions).

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 
 from lerobot_histat.datasets.prompt_bank import PromptBank, PromptBankError
+from lerobot_histat.policies.entity_tokens import FeatureNamesMismatchError, check_feature_names
 from lerobot_histat.policies.icrt_histat.configuration_icrt_histat import ACTION, ICRTHistatConfig
 from lerobot_histat.policies.icrt_histat.processor_icrt_histat import (
     PROMPT,
@@ -90,6 +91,12 @@ def check_prompt_features(config: ICRTHistatConfig, meta) -> None:
         if tuple(have[key].shape) != tuple(ft.shape):
             raise PromptBankError(f"prompt dataset {name}: feature {key!r} has shape {tuple(have[key].shape)} but "
                                   f"the checkpoint was trained with {tuple(ft.shape)}; {fix}")
+    if config.feature_names:  # same shapes, other names or order: the values would be read as other objects
+        try:
+            check_feature_names(config.feature_names, {k: (meta.features.get(k) or {}).get("names")
+                                                       for k in config.feature_names}, f"prompt dataset {name}")
+        except FeatureNamesMismatchError as e:
+            raise PromptBankError(str(e)) from None
 
 
 def load_preprocessor(pretrained_path: str | Path, revision: str | None = None):

@@ -24,10 +24,14 @@ ACTION = "action"
 PromptTokens = Callable[[int, torch.device], tuple[Tensor, Tensor, "list[Tensor] | None"]]
 
 
-def interleave(obs: Tensor, act: Tensor) -> Tensor:
-    """``(B, T, D)`` observation and action tokens -> ``(B, 2T, D)`` as ``o1, a1, o2, a2, ...``."""
-    B, T, D = obs.shape
-    return torch.stack([obs, act], dim=2).reshape(B, 2 * T, D)
+def interleave(*parts: Tensor) -> Tensor:
+    """Per-step tokens, each ``(B, T, D)`` or ``(B, T, k, D)``, -> one sequence ``(B, T * sum(k), D)``, step by
+    step: ``interleave(obs, act)`` gives ``o1, a1, o2, a2, ...`` (an observation of several tokens keeps them
+    together: ``o1_1 .. o1_K, a1, o2_1, ...``)."""
+    parts = [p if p.ndim == 4 else p.unsqueeze(2) for p in parts]
+    x = torch.cat(parts, dim=2)
+    B, T, S, D = x.shape
+    return x.reshape(B, T * S, D)
 
 
 class ChunkEnsembler:
@@ -88,7 +92,7 @@ class ICRTRollout:
         """The normalised action ``(B, A)`` for the observation ``obs`` (``(B, ...)`` per key)."""
         B = next(iter(obs.values())).shape[0]
         if self.context is None:
-            self.context = RolloutContext(model.decoder, self.config.n_query_steps)
+            self.context = RolloutContext(model.decoder, self.config.n_query_steps, model.tokens_per_step)
             p_x, p_valid, self._pointer_logits = prompt_tokens(B, next(iter(obs.values())).device)
             self.context.start(p_x, p_valid)
         elif self.context.batch_size != B:
@@ -109,8 +113,10 @@ class ICRTRollout:
     def _flush(self, model) -> Tensor:
         """Append the pending ``[a_s, o_s+1, ..., a_t-1, o_t]`` to the context; their decoder outputs."""
         obs = {k: torch.stack([o[k] for o in self._pending_obs], dim=1) for k in self._pending_obs[0]}
-        tokens = model.observation_tokens(obs)
-        if self._pending_actions:
+        tokens = model.observation_tokens(obs)  # (B, T, K, D)
+        if not self._pending_actions:
+            tokens = tokens.flatten(1, 2)
+        else:
             acts = torch.stack(self._pending_actions, dim=1)
             L = model.chunk_len
             hist = self._action_history if self._action_history is not None else acts[:, :1].expand(-1, L - 1, -1)
@@ -134,9 +140,9 @@ def predict_chunk(model, config, obs: dict[str, Tensor], batch: dict[str, Any], 
     o_tok = model.observation_tokens({k: v[:, T - keep:] for k, v in obs.items()})
     if keep > 1:
         a_tok, _ = model.action_tokens(model.with_history(batch[ACTION][:, -(keep - 1):]), keep - 1, with_losses=False)
-        query = torch.cat([interleave(o_tok[:, :-1], a_tok), o_tok[:, -1:]], dim=1)
+        query = torch.cat([interleave(o_tok[:, :-1], a_tok), o_tok[:, -1]], dim=1)
     else:
-        query = o_tok
+        query = o_tok[:, -1]
     valid = torch.ones(query.shape[:2], dtype=torch.bool, device=query.device)
     p_x, p_valid, pointer_logits = prompt_tokens(query.shape[0], query.device)
     return model.chunks(model(query, valid, p_x, p_valid)[:, -1], {k: v[:, -1] for k, v in obs.items()},
