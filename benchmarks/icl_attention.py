@@ -114,6 +114,7 @@ def main(argv=None) -> int:
     variants = [*CUBE_TO_ZONE.train, *CUBE_TO_ZONE.held_out] if a.pairs == "all" else [
         CUBE_TO_ZONE.variants[t] for t in a.pairs.split(",")]
     rows, t0 = [], time.time()
+    batch = min(10, a.episodes)  # envs per batch: run_prompted_episodes' batches are rows of the recorded calls
     for v in variants:
         held = v.task not in trained
         k = (CUBE_TO_ZONE.held_out if held else CUBE_TO_ZONE.train).index(v)
@@ -121,11 +122,10 @@ def main(argv=None) -> int:
         rec = AttentionRecorder(policy)
         try:
             outcomes = run_prompted_episodes(policy, pre, post, family_env_config(), v.task, seeds, v.task,
-                                             batch_size=min(10, a.episodes))
+                                             batch_size=batch)
         finally:
             rec.close()
         # per episode (env row b of batch i), per layer: the shares of each decoder call
-        batch = min(10, a.episodes)
         per_ep: dict[int, list] = {}
         for i, layers, plen in rec.calls:
             for b in range(layers[0].shape[0]):
