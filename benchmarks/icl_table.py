@@ -35,12 +35,12 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import platform
 import sys
 import time
 from pathlib import Path
 
-from lerobot_histat.bench.machine import cpu_model
+from lerobot_histat.bench.machine import machine_info
+from lerobot_histat.datasets.fingerprint import dataset_fingerprint
 
 from lerobot_histat.bench.loading import load_for_eval as load
 from lerobot_histat.metrics.prompt_following import family_env_config as env_config
@@ -174,6 +174,23 @@ def markdown(cells: dict, a) -> str:
     return "\n".join(lines)
 
 
+def data_fingerprints(a) -> dict:
+    """Fingerprints of the prompt dataset and of each checkpoint's training dataset (from its
+    ``train_config.json``), so that a later analysis knows which data a figure came from."""
+    roots = {"prompts": a.prompt_root}
+    for name, ckpt in (("icrt", a.checkpoint), ("bc", a.bc_checkpoint), ("oracle", a.oracle_checkpoint)):
+        cfg = Path(ckpt or "") / "train_config.json"
+        if ckpt and cfg.is_file():
+            roots[f"{name}_training"] = (json.loads(cfg.read_text()).get("dataset") or {}).get("root")
+    out = {}
+    for name, root in roots.items():
+        try:
+            out[name] = {"root": root, **dataset_fingerprint(root)} if root else None
+        except FileNotFoundError as e:
+            out[name] = {"root": root, "error": str(e)}
+    return out
+
+
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     a = parse_args(argv)
@@ -225,7 +242,8 @@ def main(argv=None) -> int:
     print("\n" + table)
     result = {
         "command": "python benchmarks/icl_table.py " + " ".join(sys.argv[1:] if argv is None else argv),
-        "machine": {"cpu": cpu_model(), "python": platform.python_version()},
+        "machine": machine_info(),  # with the git commit
+        "data": data_fingerprints(a),
         "seeds": a.seeds, "full_length": a.full_length,
         "split": {"train": CUBE_TO_ZONE.train_pairs, "held_out": CUBE_TO_ZONE.held_out_pairs},
         "checkpoints": {"icrt": a.checkpoint, "bc": a.bc_checkpoint, "oracle": a.oracle_checkpoint},

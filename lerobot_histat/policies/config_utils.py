@@ -87,3 +87,20 @@ def check_config_class(policy, config, config_class) -> None:
             f"{type(config).__name__} (policy type {other!r}); load that checkpoint with its own class: "
             f"lerobot.policies.factory.get_policy_class({other!r}).from_pretrained(path)"
         )
+
+
+ENV_STATE_KEY = "observation.environment_state"
+
+
+def leave_out_env_state(config) -> None:
+    """``--policy.use_env_state=false``: the simulator's privileged state (object poses) is left out of the
+    inputs, so the policy reads only cameras and proprioception, as on a real robot. Removed from
+    ``input_features`` (saved with the checkpoint), so neither the model nor its prompts ever read it."""
+    if config.use_env_state or not config.input_features or ENV_STATE_KEY not in config.input_features:
+        return
+    config.input_features = {k: v for k, v in config.input_features.items() if k != ENV_STATE_KEY}
+    logger.info("%s left out of the inputs (--policy.use_env_state=false): the policy reads %s", ENV_STATE_KEY,
+                sorted(config.input_features))
+    if not any(k.startswith("observation.images.") for k in config.input_features):
+        logger.warning("--policy.use_env_state=false and no camera among the inputs: the policy sees only "
+                       "proprioception, which cannot locate objects")

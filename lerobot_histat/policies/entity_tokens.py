@@ -24,6 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_histat.policies.observation_checks import check_observation
+from lerobot_histat.policies.vision_trunks import encode_distinct_frames, feature_map
 
 logger = logging.getLogger(__name__)
 
@@ -163,21 +164,24 @@ def _mlp(d_in: int, hidden: int, d_out: int) -> nn.Sequential:
 
 
 class CameraCells(nn.Module):
-    """A camera image ``(N, C, H, W)`` -> its ResNet-18 feature map's cells as tokens ``(N, cells, d_model)``,
-    each with a learned embedding of its place."""
+    """A camera image ``(N, C, H, W)`` -> its trunk's feature-map cells as tokens ``(N, cells, d_model)``,
+    each with a learned embedding of its place. Each distinct frame is encoded once (exact)."""
 
-    def __init__(self, trunk: nn.Module, shape: tuple[int, int, int], d_model: int):
+    def __init__(self, trunk: nn.Module, shape: tuple[int, int, int], d_model: int, dedup_frames: bool = True,
+                 channels_last: bool = False):
         super().__init__()
-        self.trunk = nn.Sequential(trunk.conv1, trunk.bn1, trunk.relu, trunk.maxpool, trunk.layer1, trunk.layer2,
-                                   trunk.layer3, trunk.layer4)
+        self.trunk, channels = feature_map(trunk)
+        self.dedup_frames, self.channels_last = dedup_frames, channels_last
         with torch.no_grad():
             cells = self.trunk(torch.zeros(1, *shape)).shape[-2:]
         self.n_cells = int(cells[0] * cells[1])
-        self.proj = nn.Linear(512, d_model)
+        self.proj = nn.Linear(channels, d_model)
         self.place = nn.Parameter(torch.zeros(self.n_cells, d_model))
 
     def forward(self, img: Tensor) -> Tensor:
-        f = self.trunk(img)  # (N, 512, h, w)
+        if self.channels_last:
+            img = img.contiguous(memory_format=torch.channels_last)
+        f = encode_distinct_frames(self.trunk, img, self.dedup_frames)  # (N, channels, h, w)
         return self.proj(f.flatten(2).transpose(1, 2)) + self.place
 
 
@@ -189,7 +193,7 @@ class EntityTokenEncoder(nn.Module):
 
     def __init__(self, env_key: str | None, layout: EntityLayout | None, robot_key: str | None, robot_dim: int,
                  image_shapes: dict[str, tuple[int, int, int]], d_model: int, hidden: int = 256,
-                 trunk_factory=None):
+                 trunk_factory=None, dedup_frames: bool = True, channels_last: bool = False):
         super().__init__()
         self.env_key, self.robot_key, self.layout = env_key, robot_key, layout
         self.image_shapes = {k: tuple(int(s) for s in v) for k, v in image_shapes.items()}
@@ -207,7 +211,7 @@ class EntityTokenEncoder(nn.Module):
             for j, e in enumerate(layout.entities):
                 self.register_buffer(f"index_{j}", torch.tensor(e.index, dtype=torch.long), persistent=False)
             self.identity = nn.Parameter(torch.randn(len(layout.entities), d_model) * 0.02)
-        self.cameras = nn.ModuleList(CameraCells(trunk_factory(shape[0]), shape, d_model)
+        self.cameras = nn.ModuleList(CameraCells(trunk_factory(shape[0]), shape, d_model, dedup_frames, channels_last)
                                      for shape in self.image_shapes.values())
         self.camera_id = nn.Parameter(torch.randn(len(self.image_shapes), d_model) * 0.02)
         self.robot_mlp = _mlp(robot_dim, hidden, d_model) if robot_key is not None else None

@@ -28,12 +28,13 @@ def _shape_hint(want: tuple[int, ...]) -> str:
 
 
 def check_observation(features: Mapping[str, Sequence[int]], obs: Mapping, *, lead: int | None = None,
-                      unknown_keys: bool = False) -> tuple[int, ...] | None:
+                      unknown_keys: bool = False, ignored: Sequence[str] = ()) -> tuple[int, ...] | None:
     """Check ``obs`` against ``features`` (``{key: per-step shape}``).
 
     ``lead``: the number of leading (batch, time) dimensions every key must have, which must then agree across
     keys (returned); ``None``: any leading dimensions, compared on the trailing ones only. ``unknown_keys``: also
-    refuse ``observation.*`` keys the policy never saw (at inference; training batches carry extra columns).
+    refuse ``observation.*`` keys the policy never saw (at inference; training batches carry extra columns),
+    except ``ignored`` ones, which the policy leaves out on purpose (``--policy.use_env_state=false``).
     """
     lead_shape = None
     for key, shape in features.items():
@@ -62,7 +63,7 @@ def check_observation(features: Mapping[str, Sequence[int]], obs: Mapping, *, le
                 )
     if unknown_keys:
         extra = sorted(k for k in obs if k.startswith("observation.") and k not in features
-                       and not k.endswith("_is_pad"))
+                       and k not in ignored and not k.endswith("_is_pad"))
         if extra:
             raise ObservationMismatchError(
                 f"the observation carries {extra}, which the policy never saw in training (its inputs: "

@@ -30,6 +30,7 @@ from lerobot_histat.policies.config_utils import (
     check_tokenizer_options,
     default_tokenizer,
     invalid_config,
+    leave_out_env_state,
     normalize_every_input,
     sync_tokenizer_action_dim,
 )
@@ -58,6 +59,8 @@ class ACTHistatConfig(ACTConfig):
         kl_weight: must be 0 (no KL term; the tokenizer's losses replace it).
         normalization_mapping: as ACT's, with ``ENV`` (``observation.environment_state``) normalised to
             mean/std too; ACT's own mapping has no ``ENV`` entry, which leaves that input raw.
+        use_env_state: False leaves ``observation.environment_state`` out of the inputs (cameras and
+            proprioception only, as on a real robot).
     """
 
     # ACT builds its model without the cVAE encoder when use_vae is False; act_histat supplies z itself.
@@ -72,6 +75,7 @@ class ACTHistatConfig(ACTConfig):
     detach_action_tokens: bool = True
     tokenizer_lr: float = 1e-3
     tokenizer_weight_decay: float = 1e-4
+    use_env_state: bool = True
 
     def __post_init__(self):
         super().__post_init__()
@@ -88,6 +92,7 @@ class ACTHistatConfig(ACTConfig):
         check_tokenizer_options(self)
 
     def validate_features(self) -> None:
+        leave_out_env_state(self)
         super().validate_features()
         if self.robot_state_feature is None:
             # LeRobot's ACT model takes the latent's device from batch["observation.state"].

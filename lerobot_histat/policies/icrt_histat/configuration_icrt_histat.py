@@ -16,10 +16,12 @@ from lerobot_histat.policies.config_utils import (
     check_tokenizer_options,
     default_tokenizer,
     invalid_config,
+    leave_out_env_state,
     normalize_every_input,
     sync_tokenizer_action_dim,
 )
 from lerobot_histat.policies.object_pointer import POINTER_SOURCES
+from lerobot_histat.policies.vision_trunks import VISION_BACKBONES
 from lerobot_histat.policies.optim import FusedAdamWConfig
 from lerobot_histat.tokenizers.base import TokenizerConfig
 
@@ -84,8 +86,15 @@ class ICRTHistatConfig(PreTrainedConfig):
             the input features' names) and saved with the checkpoint; a prompt dataset whose names or their
             order differ is refused.
         state_noise_std: Gaussian noise (normalised units) added to the state inputs in training; 0 = off.
-        vision_backbone: camera encoder (``resnet18``; the only one built).
-        pretrained_backbone_weights: path to a local ResNet-18 ``state_dict`` file (``.pt``/``.pth`` or
+        use_env_state: False leaves ``observation.environment_state`` (the simulator's object poses) out of
+            the inputs: the policy reads only cameras and proprioception, as on a real robot.
+        vision_backbone: camera trunk (``policies/vision_trunks.py``): ``resnet18`` (the paper's) or
+            ``plain_conv`` (ManiSkill's RGB-baseline CNN, about 10x cheaper on a CPU at 64x64).
+        dedup_frames: encode each distinct camera frame of a batch once (exact: same loss and gradients; a
+            query window padded at an episode start repeats a frame). Off only to measure its effect.
+        channels_last: feed camera frames to the trunk in channels-last memory layout (whether it is
+            faster depends on the machine: ``benchmarks/camera_step.py``).
+        pretrained_backbone_weights: path to a local ``state_dict`` file of the trunk (``.pt``/``.pth`` or
             ``.safetensors``) or None (trained from scratch). Never downloaded.
         image_feature_dim: per-camera feature width after the backbone's projection.
         state_hidden_dim: hidden width of the MLP that embeds the concatenated state vectors.
@@ -166,7 +175,10 @@ class ICRTHistatConfig(PreTrainedConfig):
 
     # Observation encoder.
     state_noise_std: float = 0.0
+    use_env_state: bool = True
     vision_backbone: str = "resnet18"
+    dedup_frames: bool = True
+    channels_last: bool = False
     pretrained_backbone_weights: str | None = None
     image_feature_dim: int = 128
     state_hidden_dim: int = 256
@@ -244,8 +256,9 @@ class ICRTHistatConfig(PreTrainedConfig):
             if asked:
                 _invalid(f"{', '.join(asked)} cannot be honoured with --policy.use_prompt=false (the BC-Transformer "
                          "baseline reads no prompt); drop them, or use a policy trained with prompts")
-        if not self.vision_backbone == "resnet18":
-            _invalid(f"only vision_backbone='resnet18' is supported, got {self.vision_backbone!r}")
+        if self.vision_backbone not in VISION_BACKBONES:
+            _invalid(f"--policy.vision_backbone must be one of {', '.join(VISION_BACKBONES)}, "
+                     f"got {self.vision_backbone!r}")
         if self.observation_tokens not in OBSERVATION_TOKENS:
             _invalid(f"--policy.observation_tokens must be one of {', '.join(OBSERVATION_TOKENS)}, "
                      f"got {self.observation_tokens!r}")
@@ -287,6 +300,10 @@ class ICRTHistatConfig(PreTrainedConfig):
         )
 
     def validate_features(self) -> None:
+        leave_out_env_state(self)
+        if self.object_pointer_groups and not self.use_env_state:
+            raise ValueError("--policy.object_pointer_groups points at objects of observation.environment_state, "
+                             "which --policy.use_env_state=false leaves out; drop one of the two")
         if self.action_feature is None or len(self.action_feature.shape) != 1:
             raise ValueError(
                 "icrt_histat needs a 1-D 'action' output feature; the dataset has "

@@ -50,7 +50,8 @@ from lerobot_histat.policies.config_utils import check_config_class, check_datas
 from lerobot_histat.policies.model_card import build_model_card
 from lerobot_histat.policies.object_pointer import ObjectPointer, resolve_groups, task_labels
 from lerobot_histat.policies.entity_tokens import EntityLayout, EntityTokenEncoder, find_entities
-from lerobot_histat.policies.observation_encoder import ObservationEncoder, mlp, resnet18_trunk
+from lerobot_histat.policies.observation_encoder import ObservationEncoder, mlp
+from lerobot_histat.policies.vision_trunks import make_trunk
 from lerobot_histat.policies.tokenizer_setup import fit_if_needed, with_tokenizer_group
 from lerobot_histat.policies.transformer import CausalDecoder, DecoderConfig, RolloutContext
 from lerobot_histat.tokenizers.base import TokenizerOutput, make_tokenizer
@@ -73,7 +74,7 @@ def make_observation_encoder(config: ICRTHistatConfig, state_keys: list[str], im
             {k: config.input_features[k].shape[0] for k in state_keys},
             {k: tuple(config.input_features[k].shape) for k in image_keys},
             config.d_model, config.state_hidden_dim, config.image_feature_dim, config.backbone_group_norm,
-            config.pretrained_backbone_weights,
+            config.pretrained_backbone_weights, config.vision_backbone, config.dedup_frames, config.channels_last,
         )
     layout = None
     if OBS_ENV_STATE in state_keys:
@@ -88,7 +89,9 @@ def make_observation_encoder(config: ICRTHistatConfig, state_keys: list[str], im
         OBS_ENV_STATE if layout is not None else None, layout, robot,
         config.input_features[OBS_STATE].shape[0] if robot else 0,
         {k: tuple(config.input_features[k].shape) for k in image_keys}, config.d_model, config.state_hidden_dim,
-        trunk_factory=lambda c: resnet18_trunk(c, config.backbone_group_norm, config.pretrained_backbone_weights),
+        trunk_factory=lambda c: make_trunk(config.vision_backbone, c, config.backbone_group_norm,
+                                           config.pretrained_backbone_weights),
+        dedup_frames=config.dedup_frames, channels_last=config.channels_last,
     )
 
 

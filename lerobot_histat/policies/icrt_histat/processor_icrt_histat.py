@@ -46,6 +46,7 @@ from lerobot.processor import (
 from lerobot.processor.converters import create_transition
 from lerobot.processor import TransitionKey
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
+from lerobot.utils.constants import OBS_ENV_STATE
 from torch import Tensor
 
 from lerobot_histat.datasets.episode_progress import EpisodeTable
@@ -101,20 +102,22 @@ class ICRTObservationCheckStep(ProcessorStep):
     """Checks each observation feature's per-step shape against the policy config (before normalisation).
 
     ``features``: ``{key: shape}`` of the policy's input features. At inference an observation key the
-    policy never saw is an error too (training batches may carry extra dataset columns).
+    policy never saw is an error too (training batches may carry extra dataset columns), except the
+    ``ignored`` keys, which the policy leaves out on purpose (``--policy.use_env_state=false``).
     """
 
     features: dict[str, list[int]] = field(default_factory=dict)
+    ignored: list[str] = field(default_factory=list)
 
     def __call__(self, transition):
         obs = transition.get(TransitionKey.OBSERVATION) or {}
         if not obs:  # e.g. actions only (normalising a demonstration's actions)
             return transition
-        check_observation(self.features, obs, unknown_keys=not is_training_sample(transition))
+        check_observation(self.features, obs, unknown_keys=not is_training_sample(transition), ignored=self.ignored)
         return transition
 
     def get_config(self) -> dict[str, Any]:
-        return {"features": {k: list(v) for k, v in self.features.items()}}
+        return {"features": {k: list(v) for k, v in self.features.items()}, "ignored": list(self.ignored)}
 
     def transform_features(self, features):
         return features
@@ -375,7 +378,10 @@ def make_icrt_histat_pre_post_processors(
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
     s = make_default_policy_processor_steps(config, dataset_stats)
-    check = ICRTObservationCheckStep(features={k: list(ft.shape) for k, ft in config.input_features.items()})
+    # Left out on purpose (--policy.use_env_state=false): the env still sends it; the policy never reads it.
+    ignored = [] if config.use_env_state else [OBS_ENV_STATE]
+    check = ICRTObservationCheckStep(features={k: list(ft.shape) for k, ft in config.input_features.items()},
+                                     ignored=ignored)
     state_keys, image_keys = prompt_keys(config)
     context = ICRTContextStep(
         repo_id=config.prompt_dataset_repo_id, root=config.prompt_dataset_root,
