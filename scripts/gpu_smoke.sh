@@ -9,6 +9,7 @@
 # Outputs under ${OUT:-outputs/gpu_smoke} (data/, train_*/, eval_*/ and a log per stage); timings per stage.
 #   bash scripts/gpu_smoke.sh
 #   OUT=/tmp/smoke SMOKE_EVAL_ACT=1 bash scripts/gpu_smoke.sh   # also evaluate the act_histat checkpoint
+#   SMOKE_CAMERA=1 bash scripts/gpu_smoke.sh   # also cameras only: record RGB-D, train, evaluate from pixels
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -117,6 +118,31 @@ if [ -n "${SMOKE_EVAL_ACT:-}" ]; then
   stage "evaluate act_histat: ${EVAL_EPISODES} episodes with lerobot-eval on cuda"
   evaluate act_histat
   done_stage "eval act_histat"
+fi
+
+if [ -n "${SMOKE_CAMERA:-}" ]; then
+  # Cameras only (docs/cameras.md): base + hand camera, RGB-D, 64x64; icrt_histat without the env state, the
+  # paper's ResNet-18. Never run on a GPU yet (no GPU was lent when it was written).
+  CAM_ENV=(--env.type=maniskill --env.task=PickCube-v1 --env.obs_type=pixels_agent_pos --env.sim_backend="$SIM_BACKEND"
+           '--env.camera_names=[base_camera,hand_camera]' --env.use_depth=true --env.observation_height=64
+           --env.observation_width=64)
+  CAM_DATA="$OUT/data/PickCube_rgbd64"
+  stage "camera: record ${DEMOS} RGB-D demonstrations -> ${CAM_DATA}"
+  run record_camera "$BIN/lerobot-histat-record" "${CAM_ENV[@]}" --num_episodes="$DEMOS" --root="$CAM_DATA" \
+    --repo_id=local/gpu_smoke_PickCube_rgbd64 --seed=0 --num_workers=1
+  done_stage "record camera"
+  stage "camera: train icrt_histat from cameras + proprioception, ${STEPS} steps on cuda with AMP"
+  mapfile -t args < <(train_args icrt_histat)
+  run train_camera "$BIN/lerobot-train" "${args[@]}" --policy.use_env_state=false --policy.vision_backbone=resnet18 \
+    --dataset.repo_id=local/gpu_smoke_PickCube_rgbd64 --dataset.root="$CAM_DATA" --policy.device=cuda \
+    --policy.use_amp=true --policy.push_to_hub=false --wandb.enable=false --batch_size="$BATCH" --steps="$STEPS" \
+    --save_freq="$STEPS" --log_freq=5 --num_workers=2 --seed=1 --output_dir="$OUT/train_camera" --job_name=gpu_smoke_camera
+  done_stage "train camera"
+  stage "camera: evaluate from pixels, ${EVAL_EPISODES} episodes"
+  run eval_camera "$BIN/lerobot-eval" --policy.path="$OUT/train_camera/checkpoints/last/pretrained_model" \
+    "${CAM_ENV[@]}" --policy.device=cuda --eval.n_episodes="$EVAL_EPISODES" --eval.batch_size="$EVAL_EPISODES" \
+    --output_dir="$OUT/eval_camera" --seed="$EVAL_SEED"
+  done_stage "eval camera"
 fi
 
 echo
