@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from lerobot_histat.policies.observation_checks import check_observation
+from lerobot_histat.policies.observation_encoder import ObservationInputs
 from lerobot_histat.policies.vision_trunks import encode_distinct_frames, feature_map
 
 logger = logging.getLogger(__name__)
@@ -185,7 +185,7 @@ class CameraCells(nn.Module):
         return self.proj(f.flatten(2).transpose(1, 2)) + self.place
 
 
-class EntityTokenEncoder(nn.Module):
+class EntityTokenEncoder(ObservationInputs, nn.Module):
     """A step's observation ``{key: (*lead, *shape)}`` -> tokens ``(*lead, K, d_model)``: one per entity of
     ``observation.environment_state`` (each kind's shared MLP plus the entity's identity embedding), one per
     cell of each camera's feature map, then the robot's token (``observation.state``), last, so a causal
@@ -218,18 +218,9 @@ class EntityTokenEncoder(nn.Module):
         self.readout = nn.Parameter(torch.randn(d_model) * 0.02)  # marks the step's last token
 
     @property
-    def keys(self) -> list[str]:
-        return list(self.state_dims) + list(self.image_shapes)
-
-    @property
     def tokens_per_step(self) -> int:
         n = len(self.layout.entities) if self.env_key is not None else 0
         return n + sum(c.n_cells for c in self.cameras) + 1
-
-    def check(self, obs: dict[str, Tensor], lead: int) -> tuple[int, ...]:
-        """Validate shapes; returns the leading (batch/time) shape (as ``ObservationEncoder.check``)."""
-        return check_observation({**{k: (d,) for k, d in self.state_dims.items()}, **self.image_shapes}, obs,
-                                 lead=lead)
 
     def forward(self, obs: dict[str, Tensor], lead: int = 2) -> Tensor:
         """``obs[key]`` of shape ``(*lead_dims, *feature_shape)`` -> tokens ``(*lead_dims, K, d_model)``."""

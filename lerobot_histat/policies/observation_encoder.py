@@ -33,7 +33,24 @@ def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(), nn.Linear(d_hidden, d_out))
 
 
-class ObservationEncoder(nn.Module):
+class ObservationInputs:
+    """What both observation encoders read: ``state_dims`` (key -> size) and ``image_shapes`` (key -> C, H, W)."""
+
+    state_dims: dict[str, int]
+    image_shapes: dict[str, tuple[int, int, int]]
+
+    @property
+    def keys(self) -> list[str]:
+        return list(self.state_dims) + list(self.image_shapes)
+
+    def check(self, obs: dict[str, Tensor], lead: int) -> tuple[int, ...]:
+        """Validate shapes (:func:`~lerobot_histat.policies.observation_checks.check_observation`); returns the
+        leading (batch/time) shape. ``lead`` = number of leading dims."""
+        return check_observation({**{k: (d,) for k, d in self.state_dims.items()}, **self.image_shapes}, obs,
+                                 lead=lead)
+
+
+class ObservationEncoder(ObservationInputs, nn.Module):
     """Maps a dict of per-step observation tensors ``(..., *shape)`` to tokens ``(..., d_model)``.
 
     Args:
@@ -65,16 +82,6 @@ class ObservationEncoder(nn.Module):
             self.image_proj.append(nn.Linear(trunk_out_dim(self.backbones[-1]), image_feature_dim))
             fused += image_feature_dim
         self.fuse = mlp(fused, max(d_model, fused // 2), d_model)
-
-    @property
-    def keys(self) -> list[str]:
-        return list(self.state_dims) + list(self.image_shapes)
-
-    def check(self, obs: dict[str, Tensor], lead: int) -> tuple[int, ...]:
-        """Validate shapes (:func:`~lerobot_histat.policies.observation_checks.check_observation`); returns the
-        leading (batch/time) shape. ``lead`` = number of leading dims."""
-        return check_observation({**{k: (d,) for k, d in self.state_dims.items()}, **self.image_shapes}, obs,
-                                 lead=lead)
 
     def forward(self, obs: dict[str, Tensor], lead: int = 2) -> Tensor:
         """``obs[key]`` of shape ``(*lead_dims, *feature_shape)`` -> tokens ``(*lead_dims, d_model)``."""
