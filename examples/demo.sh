@@ -47,9 +47,25 @@ EXTRA_TRAIN_ARGS=${DEMO_TRAIN_ARGS:-}
 export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
 BIN=.venv/bin
-ENV_ARGS=(--env.type="$ENV_TYPE" --env.task="$TASK" --env.obs_type=state)
+# DEMO_OBS=rgb or rgbd: the policy reads cameras and proprioception only (docs/cameras.md), as on a real
+# robot; the env state is still recorded but left out (except a goal no camera shows, which the env names).
+OBS=${DEMO_OBS:-state}
+case "$OBS" in
+  state) ENV_ARGS=(--env.type="$ENV_TYPE" --env.task="$TASK" --env.obs_type=state) ;;
+  rgb|rgbd)
+    SIZE=${DEMO_CAMERA_SIZE:-64}
+    ENV_ARGS=(--env.type="$ENV_TYPE" --env.task="$TASK" --env.obs_type=pixels_agent_pos
+              --env.observation_height="$SIZE" --env.observation_width="$SIZE")
+    [ "$ENV_TYPE" = maniskill ] && ENV_ARGS+=('--env.camera_names=[base_camera,hand_camera]')
+    [ "$OBS" = rgbd ] && ENV_ARGS+=(--env.use_depth=true)
+    mapfile -t CAMERA_POLICY_ARGS < <($BIN/python -m lerobot_histat.envs.camera_policy_args --env.type="$ENV_TYPE" \
+      --env.task="$TASK")
+    TRAIN_ARGS+=("${CAMERA_POLICY_ARGS[@]}" --policy.vision_backbone="${DEMO_VISION_BACKBONE:-plain_conv}") ;;
+  *) echo "DEMO_OBS must be state, rgb or rgbd, got '$OBS'" >&2; exit 2 ;;
+esac
 [ -n "$ROBOT" ] && ENV_ARGS+=(--env.robot="$ROBOT")
 NAME="${TASK}${ROBOT:+_$ROBOT}"
+[ "$OBS" != state ] && NAME="${NAME}_${OBS}${SIZE}"
 DATA="$OUT/data/${NAME}"
 REPO_ID="local/demo_${NAME//[^A-Za-z0-9]/_}"
 TRAIN_DIR="$OUT/train_${NAME}_${TOKENIZER}"

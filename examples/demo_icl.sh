@@ -24,14 +24,29 @@ SEEDS=${DEMO_ICL_SEEDS:-test}               # test | validation (choose settings
 DEVICE=${DEMO_DEVICE:-cpu}
 RECORD_WORKERS=${DEMO_ICL_RECORD_WORKERS:-0}  # 0 = every core
 BASELINES=${DEMO_ICL_BASELINES:-0}
-OUT=${DEMO_ICL_OUT:-outputs/demo_icl}
+# DEMO_ICL_FAMILY=stack_order: the stacking family (three cubes, a tower order; 4 orders trained, 2 held
+# out: lerobot_histat/envs/families/stack_order.json), on the general path; stages 1-3 only (its table is
+# not built yet).
+FAMILY=${DEMO_ICL_FAMILY:-cube_to_zone}
+case "$FAMILY" in
+  cube_to_zone) FAMILY_CONST=CUBE_TO_ZONE; DEFAULT_POINTER=1; DEFAULT_TOKENS=step; DEFAULT_OUT=outputs/demo_icl ;;
+  stack_order) FAMILY_CONST=STACK_ORDER; DEFAULT_POINTER=0; DEFAULT_TOKENS=entities
+               DEFAULT_OUT=outputs/demo_icl_stack_order ;;
+  *) echo "DEMO_ICL_FAMILY must be cube_to_zone or stack_order, got '$FAMILY'" >&2; exit 2 ;;
+esac
+OUT=${DEMO_ICL_OUT:-$DEFAULT_OUT}
 EXTRA_TRAIN_ARGS=${DEMO_ICL_TRAIN_ARGS:-}
 # POINTER=1 (default): the object pointer over the cubes and the zones, declared for this family (one token
 # per step). DEMO_ICL_POINTER=0 DEMO_ICL_TOKENS=entities: the policy's general path, a set of tokens per step,
 # one per object found from the feature names (nothing declared); at this budget it does not yet match the
 # pointer (docs/in_context.md, "The general path"). DEMO_ICL_POINTER=0 alone: ICRT's plain path.
-POINTER=${DEMO_ICL_POINTER:-1}
-TOKENS=${DEMO_ICL_TOKENS:-step}
+POINTER=${DEMO_ICL_POINTER:-$DEFAULT_POINTER}
+TOKENS=${DEMO_ICL_TOKENS:-$DEFAULT_TOKENS}
+if [ "$FAMILY" = stack_order ] && [ "$POINTER" = 1 ]; then
+  echo "DEMO_ICL_POINTER=1 with DEMO_ICL_FAMILY=stack_order: the pointer picks one cube per group for the whole" \
+       "episode, and a tower order uses the cubes in turn; use DEMO_ICL_POINTER=0 (the default for this family)" >&2
+  exit 2
+fi
 export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
 BIN=.venv/bin
@@ -48,9 +63,9 @@ done_stage() { echo "--- $1 took $((SECONDS - STAGE_T0)) s (total $((SECONDS - T
 # POINTER_ARGS: the object pointer over the cubes and the zones; icrt_histat picks from the prompt's frames
 # (each member scored by the group's shared network: picked from the decoder state, held-out pairs got the
 # named cube but a zone trained with that cube); the baselines have no prompt and pick from the decoder state.
-FAMILY_VARS=$(SEEDS="$SEEDS" POINTER="$POINTER" $PY - <<'PY'
-import os, shlex
-from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE as F
+FAMILY_VARS=$(SEEDS="$SEEDS" POINTER="$POINTER" FAMILY="$FAMILY" FAMILY_CONST="$FAMILY_CONST" $PY - <<'PY'
+import importlib, os, shlex
+F = getattr(importlib.import_module(f"lerobot_histat.envs.families.{os.environ['FAMILY']}"), os.environ["FAMILY_CONST"])
 
 def sh(name, value):
     print(f"{name}={shlex.quote(str(value))}")
@@ -62,6 +77,8 @@ pointer = os.environ["POINTER"] == "1"
 sh("TRAIN_TASKS", ",".join(v.task for v in F.train))
 sh("HELD_OUT_TASKS", ",".join(v.task for v in F.held_out))
 sh("ALL_TASKS", ",".join(F.variants))
+sh("N_TRAIN", len(F.train))
+sh("N_ALL", len(F.variants))
 sh("HELD_OUT", F.held_out[0].task)
 sh("HELD_OUT_TEXT", F.held_out[0].description)
 sh("TRAIN_SEED", F.seeds["train_demos"])
@@ -76,8 +93,13 @@ PY
 eval "$FAMILY_VARS"
 AFTER_SUCCESS=${DEMO_ICL_AFTER_SUCCESS_STEPS:-$FAMILY_AFTER_SUCCESS}
 PROMPT_STEPS=${DEMO_ICL_PROMPT_STEPS:-$FAMILY_PROMPT_STEPS}
-echo "training pairs: $TRAIN_TASKS"
-echo "held-out pairs: $HELD_OUT_TASKS"
+PROMPT_ARGS=()  # 0: the family has not chosen one, so the policy's default
+[ "$PROMPT_STEPS" != 0 ] && PROMPT_ARGS=(--policy.max_prompt_steps="$PROMPT_STEPS")
+if [ "$FAMILY" != cube_to_zone ] && [ "$BASELINES" = 1 ]; then
+  echo "DEMO_ICL_BASELINES=1 is built for CubeToZone only (its oracle data and table)" >&2; exit 2
+fi
+echo "training tasks: $TRAIN_TASKS"
+echo "held-out tasks: $HELD_OUT_TASKS"
 
 record() {  # record <root> <repo_id> <episodes> <seed> <tasks> [extra args]
   local root=$1 repo=$2 n=$3 seed=$4 tasks=$5; shift 5
@@ -96,11 +118,11 @@ train() {  # train <out dir> <data root> <repo_id> [extra args]
   $BIN/lerobot-train --policy.type=icrt_histat --policy.tokenizer.type=histat \
     --dataset.repo_id="$repo" --dataset.root="$data" --policy.device="$DEVICE" --policy.push_to_hub=false \
     --wandb.enable=false --batch_size="$BATCH" --steps="$STEPS" --save_freq="$STEPS" --log_freq=100 \
-    --num_workers=2 --output_dir="$dir" --job_name=demo_icl --policy.max_prompt_steps="$PROMPT_STEPS" \
+    --num_workers=2 --output_dir="$dir" --job_name=demo_icl "${PROMPT_ARGS[@]}" \
     "$@" $EXTRA_TRAIN_ARGS 2>&1 | tee "$dir.log"
 }
 
-stage "1/4 record $EPISODES demos x 6 training pairs (seeds from $TRAIN_SEED) + $PROMPT_EPISODES prompt demos x 9 pairs (seeds from $PROMPT_SEED)"
+stage "1/4 record $EPISODES demos x $N_TRAIN training tasks (seeds from $TRAIN_SEED) + $PROMPT_EPISODES prompt demos x $N_ALL tasks (seeds from $PROMPT_SEED)"
 record "$OUT/data/train" local/icl_train "$EPISODES" "$TRAIN_SEED" "$TRAIN_TASKS"
 record "$OUT/data/prompts" local/icl_prompts "$PROMPT_EPISODES" "$PROMPT_SEED" "$ALL_TASKS"
 if [ "$BASELINES" = 1 ]; then  # the same episodes, with the pair's one-hots in the observation
@@ -109,7 +131,7 @@ if [ "$BASELINES" = 1 ]; then  # the same episodes, with the pair's one-hots in 
 fi
 done_stage record
 
-stage "2/4 train icrt_histat on the 6 training pairs, $STEPS steps, batch $BATCH, observation tokens: $TOKENS"
+stage "2/4 train icrt_histat on the $N_TRAIN training tasks, $STEPS steps, batch $BATCH, observation tokens: $TOKENS"
 train "$OUT/train_icrt" "$OUT/data/train" local/icl_train --policy.observation_tokens="$TOKENS" "${POINTER_ARGS[@]}"
 if [ "$BASELINES" = 1 ]; then
   train "$OUT/train_bc" "$OUT/data/train" local/icl_train --policy.use_prompt=false \
@@ -120,7 +142,7 @@ fi
 done_stage train
 
 CKPT="$OUT/train_icrt/checkpoints/last/pretrained_model"
-stage "3/4 lerobot-eval on the held-out pair $HELD_OUT ('$HELD_OUT_TEXT'), prompt from $OUT/data/prompts"
+stage "3/4 lerobot-eval on the held-out task $HELD_OUT ('$HELD_OUT_TEXT'), prompt from $OUT/data/prompts"
 rm -rf "$OUT/eval_held_out"
 $BIN/lerobot-eval --policy.path="$CKPT" --env.type=maniskill --env.task="$HELD_OUT" --env.obs_type=state \
   --policy.prompt_dataset_root="$OUT/data/prompts" --policy.prompt_dataset_repo_id=local/icl_prompts \
@@ -128,6 +150,11 @@ $BIN/lerobot-eval --policy.path="$CKPT" --env.type=maniskill --env.task="$HELD_O
   --seed="$EVAL_SEED"
 done_stage "lerobot-eval"
 
+if [ "$FAMILY" != cube_to_zone ]; then
+  echo; echo "=== demo-icl ($FAMILY) finished in $((SECONDS - T0)) s; checkpoint $CKPT; lerobot-eval on a held-out" \
+             "order: $OUT/eval_held_out/eval_info.json (success = both stages; the per-stage table is not built yet) ==="
+  exit 0
+fi
 stage "4/4 the table ($EVAL_EPISODES episodes per cell, $SEEDS seeds)"
 TABLE_ARGS=(--checkpoint "$CKPT" --prompt_root "$OUT/data/prompts" --episodes "$EVAL_EPISODES" --seeds "$SEEDS"
             --work_dir "$OUT/table_$SEEDS" --out "$OUT/table_$SEEDS.json")

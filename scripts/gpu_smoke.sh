@@ -133,7 +133,7 @@ if [ -n "${SMOKE_CAMERA:-}" ]; then
   done_stage "record camera"
   stage "camera: train icrt_histat from cameras + proprioception, ${STEPS} steps on cuda with AMP"
   mapfile -t args < <(train_args icrt_histat)
-  run train_camera "$BIN/lerobot-train" "${args[@]}" --policy.use_env_state=false --policy.vision_backbone=resnet18 \
+  run train_camera "$BIN/lerobot-train" "${args[@]}" --policy.use_env_state=false '--policy.env_state_kept=[goal_pos]' --policy.vision_backbone=resnet18 \
     --dataset.repo_id=local/gpu_smoke_PickCube_rgbd64 --dataset.root="$CAM_DATA" --policy.device=cuda \
     --policy.use_amp=true --policy.push_to_hub=false --wandb.enable=false --batch_size="$BATCH" --steps="$STEPS" \
     --save_freq="$STEPS" --log_freq=5 --num_workers=2 --seed=1 --output_dir="$OUT/train_camera" --job_name=gpu_smoke_camera

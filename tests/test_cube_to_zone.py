@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from _family_checks import assert_variants_observe_alike
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE, TaskFamily
 from lerobot_histat.envs.maniskill import TASKS, ManiSkillEnvConfig
 from lerobot_histat.experts.base import make_expert, registered_experts
@@ -59,21 +60,7 @@ def family_envs():
 def test_two_tasks_from_one_seed_give_identical_observations(family_envs):
     """The task is really hidden: only a prompt can tell the pairs apart."""
     a, b = family_envs["CubeToZone-red-yellow-v1"], family_envs["CubeToZone-blue-purple-v1"]
-    for seed in (3, 4):
-        obs_a, _ = a.reset(seed=seed)
-        obs_b, _ = b.reset(seed=seed)
-        for key in ("agent_pos", "environment_state"):
-            np.testing.assert_array_equal(obs_a[key], obs_b[key])
-        rng = np.random.default_rng(seed)
-        for _ in range(5):  # the same actions keep them identical
-            act = rng.uniform(-1, 1, size=a.action_space.shape).astype(np.float32)
-            obs_a, *_ = a.step(act)
-            obs_b, *_ = b.step(act)
-            np.testing.assert_array_equal(obs_a["environment_state"], obs_b["environment_state"])
-    # while different seeds give different layouts
-    first, _ = a.reset(seed=3)
-    other, _ = a.reset(seed=4)
-    assert np.abs(first["environment_state"] - other["environment_state"]).max() > 0.01
+    assert_variants_observe_alike(a, b)
 
 
 def test_layout_keeps_cubes_out_of_zones_and_apart(family_envs):

@@ -8,6 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from _family_checks import assert_variants_observe_alike
 from lerobot_histat.envs.families.stack_order import HEIGHTS, STACK_ORDER, StackOrderFamily, stacked_order
 from lerobot_histat.envs.families.stack_order import stages_completed
 from lerobot_histat.envs.maniskill import TASKS, ManiSkillEnvConfig, environment_state_names
@@ -102,21 +103,8 @@ def family_envs():
 def test_two_orders_from_one_seed_give_identical_observations(family_envs):
     """The order is really hidden: only a prompt can tell the orders apart."""
     a, b = family_envs("StackOrder-red-green-blue-v1"), family_envs("StackOrder-blue-green-red-v1")
-    for seed in (3, 4):
-        obs_a, info_a = a.reset(seed=seed)
-        obs_b, info_b = b.reset(seed=seed)
-        for key in ("agent_pos", "environment_state"):
-            np.testing.assert_array_equal(obs_a[key], obs_b[key])
-        rng = np.random.default_rng(seed)
-        for _ in range(5):  # the same actions keep them identical
-            act = rng.uniform(-1, 1, size=a.action_space.shape).astype(np.float32)
-            obs_a, *_ = a.step(act)
-            obs_b, *_ = b.step(act)
-            np.testing.assert_array_equal(obs_a["environment_state"], obs_b["environment_state"])
-    # while different seeds give different layouts, with the cubes apart and nothing stacked
-    first, _ = a.reset(seed=3)
-    other, _ = a.reset(seed=4)
-    assert np.abs(first["environment_state"] - other["environment_state"]).max() > 0.01
+    assert_variants_observe_alike(a, b)
+    # the cubes start apart and nothing stacked
     for seed in range(10):
         _, info = a.reset(seed=seed)
         xy = a.privileged_state()["cube_poses"][:, :2]

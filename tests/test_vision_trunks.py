@@ -170,3 +170,65 @@ def test_use_env_state_false_reads_only_cameras_and_proprioception(cam_env_ds, p
     policy.save_pretrained(tmp_path / "ckpt")
     loaded = get_policy_class(policy_type).from_pretrained(tmp_path / "ckpt")
     assert env_key not in loaded.config.input_features
+
+
+def _icrt_cam_config(**kw):
+    return ICRTHistatConfig(device="cpu", n_query_steps=3, chunk_size=2, max_prompt_steps=4, d_model=32, n_layers=1,
+                            n_heads=2, state_hidden_dim=32, image_feature_dim=16, action_proj_hidden_dim=32,
+                            head_hidden_dim=32, temporal_ensemble_coeff=None, queries_per_prompt=2, n_action_steps=1,
+                            tokenizer=TokenizerConfig.get_choice_class("mlp")(), **kw)
+
+
+@pytest.mark.parametrize("tokens", ["step", "entities"])
+def test_env_state_kept_reads_only_the_named_features(cam_env_ds, tokens, tmp_path):
+    """--policy.env_state_kept=[e4]: a camera policy keeps a goal no camera shows, and nothing else of the env
+    state; the positions survive save and load."""
+    from lerobot_histat.policies.icrt_histat import ICRTHistatPolicy
+
+    env_key = "observation.environment_state"
+    cfg = _icrt_cam_config(use_env_state=False, env_state_kept=["e4"], observation_tokens=tokens)
+    torch.manual_seed(0)
+    policy = make_policy(cfg, ds_meta=cam_env_ds.meta)
+    assert cfg.input_features[env_key].shape == (6,) and cfg.env_state_index == [4]
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=cam_env_ds.meta.stats)
+    wds = LeRobotDataset(cam_env_ds.repo_id, root=cam_env_ds.root,
+                         delta_timestamps=resolve_delta_timestamps(cfg, cam_env_ds.meta))
+    items = [wds[i] for i in (0, 5, 11)]
+    policy.eval()
+
+    def loss(shift: dict[int, float]):
+        batch = torch.utils.data.default_collate([{**it, env_key: it[env_key] + torch.tensor(
+            [shift.get(i, 0.0) for i in range(6)])} for it in items])
+        torch.manual_seed(2)
+        return policy.forward(pre(batch))[0]
+
+    base = loss({})
+    torch.testing.assert_close(loss({0: 50.0, 1: -3.0, 5: 9.0}), base)  # features not kept: not read
+    assert not torch.allclose(loss({4: 5.0}), base)  # the kept one is read
+    # A rollout (select_action, as lerobot-eval runs it) takes the env's whole env state, reads the kept part.
+    frames = LeRobotDataset(cam_env_ds.repo_id, root=cam_env_ds.root)
+    policy.use_prompts(cam_env_ds.root, repo_id=cam_env_ds.repo_id, episodes=[0], preprocessor=pre)
+
+    def rollout(shift: dict[int, float]):
+        policy.reset()
+        out = []
+        for t in range(3):
+            obs = {k: v[None] for k, v in frames[t].items() if k.startswith("observation.")}
+            obs[env_key] = obs[env_key] + torch.tensor([shift.get(i, 0.0) for i in range(6)])
+            out.append(policy.select_action(pre(obs | {"task": [frames[t]["task"]]})))
+        return torch.stack(out)
+
+    actions = rollout({})
+    assert actions.shape[-1] == 3
+    torch.testing.assert_close(rollout({0: 50.0, 5: 9.0}), actions, atol=0, rtol=0)
+    assert not torch.allclose(rollout({4: 5.0}), actions)
+    policy.save_pretrained(tmp_path / "ckpt")
+    loaded = ICRTHistatPolicy.from_pretrained(tmp_path / "ckpt")
+    assert loaded.config.env_state_index == [4] and loaded.model.env_state_index.tolist() == [4]
+
+
+def test_env_state_kept_errors_name_the_fix(cam_env_ds):
+    with pytest.raises(ValueError, match="use_env_state=false"):
+        make_policy(_icrt_cam_config(env_state_kept=["e4"]), ds_meta=cam_env_ds.meta)
+    with pytest.raises(ValueError, match=r"\['goal_pos'\] match no feature.*'e0'"):
+        make_policy(_icrt_cam_config(use_env_state=False, env_state_kept=["goal_pos"]), ds_meta=cam_env_ds.meta)

@@ -72,6 +72,9 @@ class ManiSkillTask:
     #: names of the environment_state blocks, in order (each an object pose (7) or a position (3))
     state_blocks: tuple[tuple[str, int], ...]
     default_episode_length: int
+    #: environment_state blocks that no camera shows, so a camera-only policy must keep them
+    #: (``--policy.env_state_kept``): ManiSkill hides PickCube's goal marker from its cameras
+    camera_hidden_blocks: tuple[str, ...] = ()
     #: ManiSkill's env id and constructor arguments when they differ from the task name (task families)
     env_id: str | None = None
     env_kwargs: tuple[tuple[str, str], ...] = ()
@@ -92,6 +95,7 @@ TASKS: dict[str, ManiSkillTask] = {
         description="pick up the red cube and move it to the green goal position",
         state_blocks=(("cube_pose", 7), ("goal_pos", 3)),
         default_episode_length=100,
+        camera_hidden_blocks=("goal_pos",),
     ),
     "PushCube-v1": ManiSkillTask(
         description="push the blue cube into the red and white target region",

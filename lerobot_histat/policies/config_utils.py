@@ -96,7 +96,15 @@ def leave_out_env_state(config) -> None:
     """``--policy.use_env_state=false``: the simulator's privileged state (object poses) is left out of the
     inputs, so the policy reads only cameras and proprioception, as on a real robot. Removed from
     ``input_features`` (saved with the checkpoint), so neither the model nor its prompts ever read it."""
+    kept = list(getattr(config, "env_state_kept", None) or [])
+    if kept and config.use_env_state:
+        raise ValueError(f"--policy.env_state_kept={kept} names the parts of {ENV_STATE_KEY} a policy keeps when "
+                         "--policy.use_env_state=false; with use_env_state=true it reads all of it. Set "
+                         "--policy.use_env_state=false or drop --policy.env_state_kept")
     if config.use_env_state or not config.input_features or ENV_STATE_KEY not in config.input_features:
+        return
+    if kept:  # the feature stays; the model reads only the kept features (resolve_env_state_kept)
+        logger.info("%s left out of the inputs except %s (--policy.env_state_kept)", ENV_STATE_KEY, kept)
         return
     config.input_features = {k: v for k, v in config.input_features.items() if k != ENV_STATE_KEY}
     logger.info("%s left out of the inputs (--policy.use_env_state=false): the policy reads %s", ENV_STATE_KEY,
@@ -104,3 +112,22 @@ def leave_out_env_state(config) -> None:
     if not any(k.startswith("observation.images.") for k in config.input_features):
         logger.warning("--policy.use_env_state=false and no camera among the inputs: the policy sees only "
                        "proprioception, which cannot locate objects")
+
+
+def resolve_env_state_kept(kept: list[str], names: list[str] | None) -> list[int]:
+    """Indices of the features of ``observation.environment_state`` that ``--policy.env_state_kept`` names:
+    a feature is kept when its name equals an entry or starts with the entry and ``_`` (``goal_pos`` keeps
+    ``goal_pos_x``, ``goal_pos_y``, ``goal_pos_z``). Why: a task's goal that no camera shows (ManiSkill hides
+    PickCube's goal marker from its cameras; its own RGB baselines keep ``goal_pos`` in the state)."""
+    if not names:
+        raise ValueError(f"--policy.env_state_kept={kept} selects features of {ENV_STATE_KEY} by name, but the "
+                         "dataset gives that feature no names; record it with names (meta/info.json "
+                         "'features' -> 'names') or drop --policy.env_state_kept")
+    index, unmatched = [], []
+    for entry in kept:
+        hits = [i for i, n in enumerate(names) if n == entry or n.startswith(entry + "_")]
+        (index.extend(hits) if hits else unmatched.append(entry))
+    if unmatched:
+        raise ValueError(f"--policy.env_state_kept: {unmatched} match no feature of {ENV_STATE_KEY}; its features "
+                         f"are {list(names)}")
+    return sorted(set(index))

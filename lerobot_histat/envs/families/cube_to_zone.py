@@ -16,11 +16,11 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from functools import cached_property
-from importlib import resources
 
 import numpy as np
 
-from lerobot_histat.seeds import SEEDS, first_seed
+from lerobot_histat.envs.families.spec import read_family_spec
+from lerobot_histat.seeds import first_seed
 
 __all__ = ["CUBE_TO_ZONE", "TaskFamily", "TaskVariant"]
 
@@ -63,16 +63,11 @@ class TaskFamily:
 
     @classmethod
     def from_json(cls, filename: str) -> TaskFamily:
-        spec = json.loads(resources.files(__package__).joinpath(filename).read_text())
+        spec, shared = read_family_spec(filename)
         fam = cls(
             name=spec["family"], cubes=tuple(spec["cubes"]), zones=tuple(spec["zones"]),
             train_pairs=tuple(tuple(p) for p in spec["train"]),
-            held_out_pairs=tuple(tuple(p) for p in spec["held_out"]),
-            # the package-wide ranges (lerobot_histat/seeds.py), under the names the family's scripts use
-            seeds={"train_demos": SEEDS["demonstrations"], "prompt_demos": SEEDS["prompts"],
-                   "validation": SEEDS["validation"], "test": SEEDS["test"]},
-            after_success_steps=int(spec.get("after_success_steps", 0)),
-            max_prompt_steps=int(spec.get("max_prompt_steps", 0)),
+            held_out_pairs=tuple(tuple(p) for p in spec["held_out"]), **shared,
         )
         fam.check()
         return fam

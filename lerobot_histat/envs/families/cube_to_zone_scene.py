@@ -12,67 +12,34 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.envs.sapien_env import BaseEnv
-from mani_skill.envs.utils import randomization
-from mani_skill.sensors.camera import CameraConfig
-from mani_skill.utils import sapien_utils
 from mani_skill.utils.building import actors
 from mani_skill.utils.registration import register_env
-from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.pose import Pose
 from transforms3d.euler import euler2quat
 
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
+from lerobot_histat.envs.families.tabletop_cubes_scene import COLORS, CUBE_HALF_SIZE, TabletopCubesEnv
 
-CUBE_HALF_SIZE = 0.02
 ZONE_RADIUS = 0.045
 #: a cube counts as in a zone when its centre is this close to the zone's centre (in the plane)
 IN_ZONE_RADIUS = 0.035
-COLORS = {
-    "red": [0.9, 0.1, 0.1, 1], "green": [0.1, 0.75, 0.1, 1], "blue": [0.1, 0.2, 0.9, 1],
-    "yellow": [1.0, 0.85, 0.0, 1], "purple": [0.55, 0.2, 0.8, 1], "white": [1.0, 1.0, 1.0, 1],
-}
-#: grid cell centres (x, y) in metres, table frame (the robot base stands at x = -0.615)
-CELLS = torch.tensor([[x, y] for x in (-0.07, 0.07) for y in (-0.15, 0.0, 0.15)])
-CELL_JITTER = 0.02
 
 
 @register_env("CubeToZone-v1", max_episode_steps=200)
-class CubeToZoneEnv(BaseEnv):
+class CubeToZoneEnv(TabletopCubesEnv):
     """Three cubes, three flat zones; success: cube ``cube`` resting in zone ``zone``, released, still."""
 
-    SUPPORTED_ROBOTS = ["panda", "panda_wristcam"]
+    CUBES = CUBE_TO_ZONE.cubes
 
-    def __init__(self, *args, cube: str = "red", zone: str = "yellow", robot_uids="panda",
-                 robot_init_qpos_noise=0.02, **kwargs):
+    def __init__(self, *args, cube: str = "red", zone: str = "yellow", **kwargs):
         if cube not in CUBE_TO_ZONE.cubes or zone not in CUBE_TO_ZONE.zones:
             raise ValueError(f"CubeToZone-v1: cube must be one of {CUBE_TO_ZONE.cubes} and zone one of "
                              f"{CUBE_TO_ZONE.zones}, got cube={cube!r} zone={zone!r}")
         self.target_cube, self.target_zone = CUBE_TO_ZONE.cubes.index(cube), CUBE_TO_ZONE.zones.index(zone)
-        self.robot_init_qpos_noise = robot_init_qpos_noise
-        super().__init__(*args, robot_uids=robot_uids, **kwargs)
-
-    @property
-    def _default_sensor_configs(self):
-        pose = sapien_utils.look_at(eye=[0.3, 0, 0.6], target=[-0.1, 0, 0.1])
-        return [CameraConfig("base_camera", pose, 128, 128, np.pi / 2, 0.01, 100)]
-
-    @property
-    def _default_human_render_camera_configs(self):
-        pose = sapien_utils.look_at([0.6, 0.7, 0.6], [0.0, 0.0, 0.35])
-        return CameraConfig("render_camera", pose, 512, 512, 1, 0.01, 100)
-
-    def _load_agent(self, options: dict):
-        super()._load_agent(options, sapien.Pose(p=[-0.615, 0, 0]))
+        super().__init__(*args, **kwargs)
 
     def _load_scene(self, options: dict):
-        self.table_scene = TableSceneBuilder(env=self, robot_init_qpos_noise=self.robot_init_qpos_noise)
-        self.table_scene.build()
-        self.cubes = [
-            actors.build_cube(self.scene, half_size=CUBE_HALF_SIZE, color=COLORS[c], name=f"{c}_cube",
-                              initial_pose=sapien.Pose(p=[0.5 + 0.1 * i, 0, 0.1]))
-            for i, c in enumerate(CUBE_TO_ZONE.cubes)
-        ]
+        super()._load_scene(options)
         # Visual only (no collision, kinematic): a zone is a mark on the table, as PushCube's target.
         self.zones = [
             actors.build_cylinder(self.scene, radius=ZONE_RADIUS, half_length=1e-4, color=COLORS[z],
@@ -84,14 +51,7 @@ class CubeToZoneEnv(BaseEnv):
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         with torch.device(self.device):
             b = len(env_idx)
-            self.table_scene.initialize(env_idx)
-            cells = CELLS.to(self.device)[torch.argsort(torch.rand(b, len(CELLS)), dim=1)]  # (b, 6, 2)
-            xy = cells + (torch.rand(b, len(CELLS), 2) * 2 - 1) * CELL_JITTER
-            for i, cube in enumerate(self.cubes):
-                p = torch.zeros(b, 3)
-                p[:, :2], p[:, 2] = xy[:, i], CUBE_HALF_SIZE
-                q = randomization.random_quaternions(b, lock_x=True, lock_y=True, lock_z=False)
-                cube.set_pose(Pose.create_from_pq(p=p, q=q))
+            xy = self._place_cubes(env_idx)
             for j, zone in enumerate(self.zones):
                 p = torch.zeros(b, 3)
                 p[:, :2], p[:, 2] = xy[:, len(self.cubes) + j], 1e-3

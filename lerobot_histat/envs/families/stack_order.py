@@ -20,14 +20,13 @@ The train / held-out split lives in ``stack_order.json`` beside this file and th
 from __future__ import annotations
 
 import itertools
-import json
 from dataclasses import dataclass
 from functools import cached_property
-from importlib import resources
 
 import numpy as np
 
-from lerobot_histat.seeds import SEEDS, first_seed
+from lerobot_histat.envs.families.spec import read_family_spec
+from lerobot_histat.seeds import first_seed
 
 __all__ = ["HEIGHTS", "STACK_ORDER", "StackOrderFamily", "StackOrderVariant", "stacked_order",
            "stages_completed"]
@@ -83,16 +82,11 @@ class StackOrderFamily:
 
     @classmethod
     def from_json(cls, filename: str) -> StackOrderFamily:
-        spec = json.loads(resources.files(__package__).joinpath(filename).read_text())
+        spec, shared = read_family_spec(filename)
         fam = cls(
             name=spec["family"], cubes=tuple(spec["cubes"]),
             train_orders=tuple(tuple(o) for o in spec["train"]),
-            held_out_orders=tuple(tuple(o) for o in spec["held_out"]),
-            # the package-wide ranges (lerobot_histat/seeds.py), under the names the family scripts use
-            seeds={"train_demos": SEEDS["demonstrations"], "prompt_demos": SEEDS["prompts"],
-                   "validation": SEEDS["validation"], "test": SEEDS["test"]},
-            after_success_steps=int(spec.get("after_success_steps", 0)),
-            max_prompt_steps=int(spec.get("max_prompt_steps", 0)),
+            held_out_orders=tuple(tuple(o) for o in spec["held_out"]), **shared,
         )
         fam.check()
         return fam

@@ -18,21 +18,13 @@ The LeRobot wrapper (``envs/maniskill.py``) reads the scene's own observation th
 from __future__ import annotations
 
 import numpy as np
-import sapien
 import torch
-from mani_skill.envs.sapien_env import BaseEnv
-from mani_skill.envs.utils import randomization
-from mani_skill.sensors.camera import CameraConfig
-from mani_skill.utils import sapien_utils
-from mani_skill.utils.building import actors
 from mani_skill.utils.registration import register_env
-from mani_skill.utils.scene_builder.table import TableSceneBuilder
-from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
-# the same cubes and grid as CubeToZone (importing it registers CubeToZone-v1 too, which is harmless)
-from lerobot_histat.envs.families.cube_to_zone_scene import CELL_JITTER, CELLS, COLORS, CUBE_HALF_SIZE
 from lerobot_histat.envs.families.stack_order import STACK_ORDER
+# the same cubes, cameras and grid as CubeToZone
+from lerobot_histat.envs.families.tabletop_cubes_scene import CUBE_HALF_SIZE, TabletopCubesEnv
 
 #: a cube rests on another when their centres are this close in the plane (StackCube's test: the half
 #: diagonal of a face plus 5 mm) ...
@@ -46,58 +38,26 @@ SOLVER_POSITION_ITERATIONS = 25
 
 
 @register_env("StackOrder-v1", max_episode_steps=200)
-class StackOrderEnv(BaseEnv):
+class StackOrderEnv(TabletopCubesEnv):
     """Three cubes; success: ``middle`` resting on ``bottom``, ``top`` resting on ``middle``, released, still."""
 
-    SUPPORTED_ROBOTS = ["panda", "panda_wristcam"]
+    CUBES = STACK_ORDER.cubes
 
-    def __init__(self, *args, bottom: str = "red", middle: str = "green", top: str = "blue",
-                 robot_uids="panda", robot_init_qpos_noise=0.02, **kwargs):
+    def __init__(self, *args, bottom: str = "red", middle: str = "green", top: str = "blue", **kwargs):
         order = (bottom, middle, top)
         if sorted(order) != sorted(STACK_ORDER.cubes):
             raise ValueError(f"StackOrder-v1: bottom, middle and top must be the cubes {STACK_ORDER.cubes} "
                              f"in some order, got {order}")
         self.order = tuple(STACK_ORDER.cubes.index(c) for c in order)
-        self.robot_init_qpos_noise = robot_init_qpos_noise
-        super().__init__(*args, robot_uids=robot_uids, **kwargs)
+        super().__init__(*args, **kwargs)
 
     @property
     def _default_sim_config(self):
         return SimConfig(scene_config=SceneConfig(solver_position_iterations=SOLVER_POSITION_ITERATIONS))
 
-    @property
-    def _default_sensor_configs(self):
-        pose = sapien_utils.look_at(eye=[0.3, 0, 0.6], target=[-0.1, 0, 0.1])
-        return [CameraConfig("base_camera", pose, 128, 128, np.pi / 2, 0.01, 100)]
-
-    @property
-    def _default_human_render_camera_configs(self):
-        pose = sapien_utils.look_at([0.6, 0.7, 0.6], [0.0, 0.0, 0.35])
-        return CameraConfig("render_camera", pose, 512, 512, 1, 0.01, 100)
-
-    def _load_agent(self, options: dict):
-        super()._load_agent(options, sapien.Pose(p=[-0.615, 0, 0]))
-
-    def _load_scene(self, options: dict):
-        self.table_scene = TableSceneBuilder(env=self, robot_init_qpos_noise=self.robot_init_qpos_noise)
-        self.table_scene.build()
-        self.cubes = [
-            actors.build_cube(self.scene, half_size=CUBE_HALF_SIZE, color=COLORS[c], name=f"{c}_cube",
-                              initial_pose=sapien.Pose(p=[0.5 + 0.1 * i, 0, 0.1]))
-            for i, c in enumerate(STACK_ORDER.cubes)
-        ]
-
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         with torch.device(self.device):
-            b = len(env_idx)
-            self.table_scene.initialize(env_idx)
-            cells = CELLS.to(self.device)[torch.argsort(torch.rand(b, len(CELLS)), dim=1)]  # (b, 6, 2)
-            xy = cells + (torch.rand(b, len(CELLS), 2) * 2 - 1) * CELL_JITTER
-            for i, cube in enumerate(self.cubes):
-                p = torch.zeros(b, 3)
-                p[:, :2], p[:, 2] = xy[:, i], CUBE_HALF_SIZE
-                q = randomization.random_quaternions(b, lock_x=True, lock_y=True, lock_z=False)
-                cube.set_pose(Pose.create_from_pq(p=p, q=q))
+            self._place_cubes(env_idx)
 
     # -- success -------------------------------------------------------------------------------------
     def grasped(self) -> torch.Tensor:

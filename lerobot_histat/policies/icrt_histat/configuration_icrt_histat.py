@@ -88,6 +88,10 @@ class ICRTHistatConfig(PreTrainedConfig):
         state_noise_std: Gaussian noise (normalised units) added to the state inputs in training; 0 = off.
         use_env_state: False leaves ``observation.environment_state`` (the simulator's object poses) out of
             the inputs: the policy reads only cameras and proprioception, as on a real robot.
+        env_state_kept: with ``use_env_state=false``, the parts of ``observation.environment_state`` still
+            read, by feature-name prefix (``[goal_pos]``): a task's goal that no camera shows. ManiSkill hides
+            PickCube's goal marker from its cameras, and its own RGB baselines keep ``goal_pos`` in the state.
+            ``env_state_index`` (the kept features' positions) is filled from the dataset's names.
         vision_backbone: camera trunk (``policies/vision_trunks.py``): ``resnet18`` (the paper's) or
             ``plain_conv`` (ManiSkill's RGB-baseline CNN, about 10x cheaper on a CPU at 64x64).
         dedup_frames: encode each distinct camera frame of a batch once (exact: same loss and gradients; a
@@ -176,6 +180,8 @@ class ICRTHistatConfig(PreTrainedConfig):
     # Observation encoder.
     state_noise_std: float = 0.0
     use_env_state: bool = True
+    env_state_kept: list[str] = field(default_factory=list)
+    env_state_index: list[int] | None = None
     vision_backbone: str = "resnet18"
     dedup_frames: bool = True
     channels_last: bool = False

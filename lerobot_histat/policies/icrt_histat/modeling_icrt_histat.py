@@ -46,10 +46,11 @@ from lerobot_histat.policies.icrt_histat.configuration_icrt_histat import (
 from lerobot_histat.policies.icrt_histat.processor_icrt_histat import ACTION_TIMESTAMPS, PROMPT_INDEX
 from lerobot_histat.policies.icrt_histat.prompts import PromptLibrary, PromptSource, split_prompt
 from lerobot_histat.policies.icrt_histat.rollout import ChunkEnsembler, ICRTRollout, interleave, predict_chunk
-from lerobot_histat.policies.config_utils import check_config_class, check_dataset_features
+from lerobot_histat.policies.config_utils import check_config_class, check_dataset_features, resolve_env_state_kept
 from lerobot_histat.policies.model_card import build_model_card
 from lerobot_histat.policies.object_pointer import ObjectPointer, resolve_groups, task_labels
 from lerobot_histat.policies.entity_tokens import EntityLayout, EntityTokenEncoder, find_entities
+from lerobot_histat.policies.observation_checks import check_observation
 from lerobot_histat.policies.observation_encoder import ObservationEncoder, mlp
 from lerobot_histat.policies.vision_trunks import make_trunk
 from lerobot_histat.policies.tokenizer_setup import fit_if_needed, with_tokenizer_group
@@ -66,12 +67,25 @@ def positions(valid: Tensor, start: Tensor | None = None) -> Tensor:
     return pos if start is None else pos + start[:, None]
 
 
+def env_state_dim(config: ICRTHistatConfig) -> int:
+    """How many features of ``observation.environment_state`` the model reads (all, or the kept ones)."""
+    if config.env_state_kept and config.env_state_index is None:
+        raise ValueError(
+            f"--policy.env_state_kept={config.env_state_kept} was never resolved to feature positions "
+            "(config.env_state_index); build the policy with the dataset's metadata (lerobot-train does: "
+            "ICRTHistatPolicy(config, dataset_meta=...))")
+    if config.env_state_index is not None:
+        return len(config.env_state_index)
+    return config.input_features[OBS_ENV_STATE].shape[0]
+
+
 def make_observation_encoder(config: ICRTHistatConfig, state_keys: list[str], image_keys: list[str]) -> nn.Module:
     """``--policy.observation_tokens``: ``"step"`` (one token per step: an MLP over the whole state, ResNet
     features pooled) or ``"entities"`` (a set of tokens per step: ``policies/entity_tokens.py``)."""
     if config.observation_tokens == "step":
         return ObservationEncoder(
-            {k: config.input_features[k].shape[0] for k in state_keys},
+            {k: env_state_dim(config) if k == OBS_ENV_STATE else config.input_features[k].shape[0]
+             for k in state_keys},
             {k: tuple(config.input_features[k].shape) for k in image_keys},
             config.d_model, config.state_hidden_dim, config.image_feature_dim, config.backbone_group_norm,
             config.pretrained_backbone_weights, config.vision_backbone, config.dedup_frames, config.channels_last,
@@ -81,8 +95,7 @@ def make_observation_encoder(config: ICRTHistatConfig, state_keys: list[str], im
         if config.entity_layout is None:
             # No dataset names reached the config (a policy built without dataset_meta): the same rule on no
             # names, which says what it chose.
-            config.entity_layout = find_entities(None, config.input_features[OBS_ENV_STATE].shape[0],
-                                                 config.entity_chunk_size).to_config()
+            config.entity_layout = find_entities(None, env_state_dim(config), config.entity_chunk_size).to_config()
         layout = EntityLayout.from_config(config.entity_layout)
     robot = OBS_STATE if OBS_STATE in state_keys else None
     return EntityTokenEncoder(
@@ -106,6 +119,9 @@ class ICRT(nn.Module):
         self.action_dim = config.action_feature.shape[0]
         self.chunk_len = config.tokenizer.min_seq_len  # L
         self.obs_encoder = make_observation_encoder(config, self.state_keys, self.image_keys)
+        index = config.env_state_index if OBS_ENV_STATE in self.state_keys else None
+        self.register_buffer("env_state_index", None if index is None else torch.tensor(index, dtype=torch.long),
+                             persistent=False)  # in the config already
         # Tokens per step: the observation's (1, or one per entity / camera cell) and the action's.
         self.obs_tokens = getattr(self.obs_encoder, "tokens_per_step", 1)
         self.tokens_per_step = self.obs_tokens + 1
@@ -138,9 +154,17 @@ class ICRT(nn.Module):
         self.head = mlp(config.d_model, config.head_hidden_dim, config.chunk_size * self.action_dim)
 
     # -- tokens --------------------------------------------------------------------------------------
+    def check_inputs(self, obs: dict[str, Tensor], lead: int) -> tuple[int, ...]:
+        """The observation's shapes as the dataset has them (before ``env_state_kept`` selects features);
+        returns the leading shape."""
+        return check_observation({k: tuple(self.config.input_features[k].shape) for k in self.obs_encoder.keys},
+                                 obs, lead=lead)
+
     def observation_tokens(self, obs: dict[str, Tensor], lead: int = 2) -> Tensor:
         """Observations ``{key: (*lead, ...)}`` -> tokens ``(*lead, obs_tokens, D)``."""
         obs = {k: obs[k] for k in self.obs_encoder.keys}
+        if self.env_state_index is not None:  # --policy.env_state_kept: only those features are read
+            obs[OBS_ENV_STATE] = obs[OBS_ENV_STATE].index_select(-1, self.env_state_index)
         if self.training and self.config.state_noise_std > 0:
             # Robustness to the small state deviations a policy's own rollouts produce (noise in normalised
             # units on proprioception / object state; cameras untouched).
@@ -262,9 +286,13 @@ class ICRTHistatPolicy(PreTrainedPolicy):
             # The names the checkpoint reads its inputs by: a prompt dataset whose names or order differ is refused.
             config.feature_names = {k: list(dataset_meta.features[k]["names"]) for k in (OBS_STATE, OBS_ENV_STATE)
                                     if k in config.input_features and (dataset_meta.features.get(k) or {}).get("names")}
+            env_names = (dataset_meta.features.get(OBS_ENV_STATE) or {}).get("names")
+            if config.env_state_kept and OBS_ENV_STATE in config.input_features:
+                config.env_state_index = resolve_env_state_kept(config.env_state_kept, env_names)
+                env_names = [env_names[i] for i in config.env_state_index]
+                logger.info("%s: the policy reads only %s (--policy.env_state_kept)", OBS_ENV_STATE, env_names)
             if config.observation_tokens == "entities" and OBS_ENV_STATE in config.input_features:
-                layout = find_entities((dataset_meta.features.get(OBS_ENV_STATE) or {}).get("names"),
-                                       config.input_features[OBS_ENV_STATE].shape[0], config.entity_chunk_size)
+                layout = find_entities(env_names, env_state_dim(config), config.entity_chunk_size)
                 config.entity_layout = layout.to_config()
                 logger.info("observation tokens of %s: %s", OBS_ENV_STATE, layout.describe())
             if config.object_pointer_groups:
@@ -435,7 +463,7 @@ class ICRTHistatPolicy(PreTrainedPolicy):
 
     def _observation(self, batch: dict[str, Any], lead: int) -> dict[str, Tensor]:
         obs = {k: batch[k] for k in self.inference_model.obs_encoder.keys if k in batch}
-        self.inference_model.obs_encoder.check(obs, lead=lead)
+        self.inference_model.check_inputs(obs, lead=lead)
         return obs
 
     def _prompt_tokens(self, batch: dict[str, Any]):

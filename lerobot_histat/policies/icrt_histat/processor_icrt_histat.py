@@ -379,7 +379,7 @@ def make_icrt_histat_pre_post_processors(
 ]:
     s = make_default_policy_processor_steps(config, dataset_stats)
     # Left out on purpose (--policy.use_env_state=false): the env still sends it; the policy never reads it.
-    ignored = [] if config.use_env_state else [OBS_ENV_STATE]
+    ignored = [] if OBS_ENV_STATE in config.input_features or config.use_env_state else [OBS_ENV_STATE]
     check = ICRTObservationCheckStep(features={k: list(ft.shape) for k, ft in config.input_features.items()},
                                      ignored=ignored)
     state_keys, image_keys = prompt_keys(config)

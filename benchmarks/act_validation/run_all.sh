@@ -12,7 +12,14 @@ ENVMAP="--policy.normalization_mapping='{\"VISUAL\":\"MEAN_STD\",\"STATE\":\"MEA
 R=results/act_validation
 W=outputs/act_validation
 DRY=${DRY:-}
-step() { echo "=== [$(date -u +%H:%M:%S) UTC] $1"; shift; "${PC[@]}" "$@" $DRY; echo "=== [$(date -u +%H:%M:%S) UTC] done rc=$?"; }
+# A step whose results JSON exists is skipped: rerunning it would reuse the runs but rewrite their
+# provenance (git, load, time) with today's.
+step() {
+  local label=$1 out; shift
+  out=$(printf '%s\n' "$@" | grep -A1 -x -- --results | tail -1)
+  if [ -f "$out" ] && [ -z "$DRY" ]; then echo "=== $label: $out exists, skipped"; return; fi
+  echo "=== [$(date -u +%H:%M:%S) UTC] $label"; "${PC[@]}" "$@" $DRY; echo "=== [$(date -u +%H:%M:%S) UTC] done rc=$?"
+}
 
 # 1-2. the fix: LeRobot ACT with ENV in its mapping, act_histat (HiST-AT) with its new default
 step "fixed: act + ENV mapping, act_histat" --policies act,act_histat --chunk_size 8 --n_action_steps 1 --lrs 1e-4 \

@@ -1,4 +1,4 @@
-"""Collect issue 42's validation runs (outputs/act_validation/run_all.sh) into results/act_validation/:
+"""Collect issue 42's validation runs (benchmarks/act_validation/run_all.sh) into results/act_validation/:
 summary.json, summary.md, and per run its train log, eval log and eval_info.json. Unfinished runs are listed
 with their log path."""
 from __future__ import annotations
@@ -47,7 +47,7 @@ def main() -> None:
            "record_command": "lerobot-histat-record --env.type=maniskill --env.task=PickCube-v1 --env.obs_type=state "
                              "--num_episodes=800 --root=outputs/act_data/PickCube-v1 --repo_id=local/act_pickcube "
                              "--seed=0 --num_workers=1",
-           "driver": "outputs/act_validation/run_all.sh (benchmarks/policy_compare.py, one run at a time)",
+           "driver": "benchmarks/act_validation/run_all.sh (benchmarks/policy_compare.py, one run at a time)",
            "budget": "2500 steps x batch 16, training seed 1000, dim_model 256, dim_feedforward 1024, n_action_steps 1, "
                      "temporal_ensemble_coeff 0.01; 50 episodes on validation seeds 100000-100049",
            "machine_note": "2 shared CPU cores; other workers' jobs ran beside these (load average 3-15), so "
