@@ -37,11 +37,22 @@ esac
 OUT=${DEMO_ICL_OUT:-$DEFAULT_OUT}
 EXTRA_TRAIN_ARGS=${DEMO_ICL_TRAIN_ARGS:-}
 # POINTER=1 (default): the object pointer over the cubes and the zones, declared for this family (one token
-# per step). DEMO_ICL_POINTER=0 DEMO_ICL_TOKENS=entities: the policy's general path, a set of tokens per step,
-# one per object found from the feature names (nothing declared); at this budget it does not yet match the
-# pointer (docs/in_context.md, "The general path"). DEMO_ICL_POINTER=0 alone: ICRT's plain path.
+# per step). DEMO_ICL_POINTER=entity: the policy's general path with nothing declared and no task-text loss:
+# a set of tokens per step, one per object found from the feature names, each carrying what the prompt did
+# with it (--policy.prompt_memory), and a pointer over each kind of alike objects found from the names
+# (--policy.entity_pointer; docs/in_context.md, "The general path"). DEMO_ICL_POINTER=0
+# DEMO_ICL_TOKENS=entities: the entity tokens alone. DEMO_ICL_POINTER=0 alone: ICRT's plain path.
 POINTER=${DEMO_ICL_POINTER:-$DEFAULT_POINTER}
 TOKENS=${DEMO_ICL_TOKENS:-$DEFAULT_TOKENS}
+case "$POINTER" in
+  0|1) ;;
+  entity) if [ "${DEMO_ICL_TOKENS:-entities}" != entities ]; then
+            echo "DEMO_ICL_POINTER=entity reads entity tokens; drop DEMO_ICL_TOKENS=$DEMO_ICL_TOKENS" >&2; exit 2
+          fi
+          TOKENS=entities ;;
+  *) echo "DEMO_ICL_POINTER must be 1 (declared), entity (found from the names) or 0 (none), got '$POINTER'" >&2
+     exit 2 ;;
+esac
 if [ "$FAMILY" = stack_order ] && [ "$POINTER" = 1 ]; then
   echo "DEMO_ICL_POINTER=1 with DEMO_ICL_FAMILY=stack_order: the pointer picks one cube per group for the whole" \
        "episode, and a tower order uses the cubes in turn; use DEMO_ICL_POINTER=0 (the default for this family)" >&2
@@ -91,6 +102,9 @@ sh_array("BASELINE_POINTER_ARGS", F.policy_args(use_prompt=False) if pointer els
 PY
 )
 eval "$FAMILY_VARS"
+if [ "$POINTER" = entity ]; then  # the baselines read no prompt, so no memory of one: entity tokens alone
+  POINTER_ARGS=(--policy.prompt_memory=true --policy.entity_pointer=true); BASELINE_POINTER_ARGS=()
+fi
 AFTER_SUCCESS=${DEMO_ICL_AFTER_SUCCESS_STEPS:-$FAMILY_AFTER_SUCCESS}
 PROMPT_STEPS=${DEMO_ICL_PROMPT_STEPS:-$FAMILY_PROMPT_STEPS}
 PROMPT_ARGS=()  # 0: the family has not chosen one, so the policy's default

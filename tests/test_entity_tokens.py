@@ -18,6 +18,7 @@ from lerobot_histat.policies.entity_tokens import (
     EntityLayout,
     EntityTokenEncoder,
     FeatureNamesMismatchError,
+    PromptMemory,
     check_feature_names,
     find_entities,
 )
@@ -182,3 +183,93 @@ def test_a_prompt_dataset_with_reordered_names_is_refused_naming_both(ds, tmp_pa
     info_path.write_text(json.dumps(info))
     with pytest.raises(PromptBankError, match=r"names of 'observation.environment_state' differ.*'e0', 'e1'.*'e1', 'e0'"):
         policy.use_prompts(other.root, repo_id="local/ent_o", preprocessor=pre)
+
+
+# -- the prompt's memory per slot (--policy.prompt_memory) ------------------------------------------------
+def test_prompt_memory_is_shared_across_slots_and_ignores_padded_frames():
+    torch.manual_seed(0)
+    mem = PromptMemory(d_model=8, hidden=16)
+    obs, act = torch.randn(2, 5, 4, 8), torch.randn(2, 5, 8)  # 2 prompts, 5 frames, 3 slots + the robot
+    valid = torch.tensor([[True] * 5, [True, True, True, False, False]])
+    out = mem(obs, act, valid)
+    assert out.shape == (2, 3, 8)
+    # one network for every slot: permuting the slots permutes their memories, nothing else
+    perm = torch.tensor([2, 0, 1])
+    swapped = torch.cat([obs[:, :, perm], obs[:, :, 3:]], dim=2)
+    torch.testing.assert_close(mem(swapped, act, valid), out[:, perm])
+    # a padded frame is never read; a valid one is
+    changed = obs.clone()
+    changed[1, 4] += 10.0
+    torch.testing.assert_close(mem(changed, act, valid)[1], out[1], atol=0, rtol=0)
+    changed[1, 0] += 10.0
+    assert not torch.allclose(mem(changed, act, valid)[1], out[1])
+
+
+def test_prompt_memory_needs_entity_tokens_and_prompts():
+    with pytest.raises(ValueError, match="prompt_memory=true.*observation_tokens=entities"):
+        ICRTHistatConfig(observation_tokens="step", prompt_memory=True)
+    with pytest.raises(ValueError, match="prompt_memory=true.*use_prompt=true"):
+        ICRTHistatConfig(observation_tokens="entities", prompt_memory=True, use_prompt=False)
+
+
+@pytest.mark.parametrize("entity_pointer", [False, True])
+def test_policy_with_prompt_memory_trains_it_reads_it_at_inference_and_saves_it(ds, tmp_path, entity_pointer):
+    cfg = _cfg(prompt_memory=True, entity_pointer=entity_pointer)
+    torch.manual_seed(0)
+    policy = make_policy(cfg, ds_meta=ds.meta)
+    if entity_pointer:
+        # the six synthetic entities are one kind: one group, found from the names, of all six
+        assert [len(g) for g in policy.model.pointer_slots] == [6]
+        torch.nn.init.normal_(policy.model.pointer.fuse[-1].weight)  # (zero at init: the picks enter as they help)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    from lerobot.datasets.factory import resolve_delta_timestamps
+
+    wds = LeRobotDataset(ds.repo_id, root=ds.root, delta_timestamps=resolve_delta_timestamps(cfg, ds.meta))
+    batch = pre(torch.utils.data.default_collate([wds[i] for i in (0, 7, 15)]))
+    loss, _ = policy.forward(batch)
+    loss.backward()  # the action loss alone trains the memory: no label, no declaration
+    assert policy.model.prompt_memory.frame[0].weight.grad.abs().sum() > 0
+    if entity_pointer:  # the action loss alone trains the picks (straight through the argmax)
+        assert policy.model.pointer_score[0].weight.grad.abs().sum() > 0
+    for p in (policy, pre, post):
+        p.save_pretrained(tmp_path / "ckpt")
+    loaded = ICRTHistatPolicy.from_pretrained(tmp_path / "ckpt")
+    frames = LeRobotDataset(ds.repo_id, root=ds.root)
+    policy.config.prompt_task = loaded.config.prompt_task = frames[0]["task"]
+
+    def rollout(p, episodes=(0,)):
+        p.use_prompts(ds.root, repo_id=ds.repo_id, episodes=list(episodes), preprocessor=pre)
+        p.eval()
+        p.reset()
+        return torch.stack([p.select_action(_obs(frames[t], pre)) for t in range(3)])
+
+    base = rollout(policy)
+    torch.testing.assert_close(rollout(loaded), base, atol=1e-6, rtol=0)
+    # the stateless path reads the memory as the rollout does
+    chunk = policy.predict_action_chunk(_obs(frames[0], pre))
+    torch.testing.assert_close(chunk[:, 0], base[0], atol=1e-6, rtol=0)
+    # the query steps read it: without it the actions move
+    with torch.no_grad():
+        policy.model.prompt_memory.out.weight.zero_()
+        policy.model.prompt_memory.out.bias.zero_()
+    assert not torch.allclose(rollout(policy), base)
+
+
+def test_entity_pointer_needs_the_memory_and_no_declared_groups_and_reads_no_task_text(ds):
+    with pytest.raises(ValueError, match="entity_pointer=true.*prompt_memory=true"):
+        ICRTHistatConfig(observation_tokens="entities", entity_pointer=True)
+    with pytest.raises(ValueError, match="entity_pointer=true.*object_pointer_groups"):
+        ICRTHistatConfig(observation_tokens="entities", prompt_memory=True, entity_pointer=True,
+                         object_pointer_groups=["a,b"])
+    policy = make_policy(_cfg(prompt_memory=True, entity_pointer=True), ds_meta=ds.meta)
+    torch.nn.init.normal_(policy.model.pointer.fuse[-1].weight)
+    pre, _ = make_pre_post_processors(policy.config, dataset_stats=ds.meta.stats)
+    frames = LeRobotDataset(ds.repo_id, root=ds.root)
+    policy.config.prompt_task = frames[0]["task"]
+    policy.use_prompts(ds.root, repo_id=ds.repo_id, episodes=[0], preprocessor=pre)
+    policy.eval()
+    runs = []
+    for text in [frames[0]["task"], "put the banana in the fridge"]:
+        policy.reset()
+        runs.append(torch.stack([policy.select_action(_obs(frames[t], pre, task=text)) for t in range(3)]))
+    torch.testing.assert_close(runs[0], runs[1], atol=0, rtol=0)

@@ -28,8 +28,8 @@ from lerobot_histat.policies.vision_trunks import encode_distinct_frames, featur
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["Entity", "EntityLayout", "EntityTokenEncoder", "FeatureNamesMismatchError", "check_feature_names",
-           "find_entities", "ENTITY_RULES"]
+__all__ = ["Entity", "EntityLayout", "EntityTokenEncoder", "FeatureNamesMismatchError", "PromptMemory", "alike_groups",
+           "check_feature_names", "find_entities", "ENTITY_RULES"]
 
 #: how :func:`find_entities` split a vector: entities from names, fixed-size chunks, or the whole vector
 ENTITY_RULES = ("entities", "chunks", "single")
@@ -143,6 +143,13 @@ def find_entities(names: list[str] | None, dim: int, chunk_size: int = 8) -> Ent
     return layout_out
 
 
+def alike_groups(layout: EntityLayout) -> list[list[int]]:
+    """Per kind of two or more entities (the cubes, the zones), the positions of its entities in the layout:
+    the groups an entity pointer picks one member of (nothing declared: they come from :func:`find_entities`)."""
+    return [g for g in ([j for j, e in enumerate(layout.entities) if e.kind == k] for k in layout.kinds)
+            if len(g) >= 2]
+
+
 def check_feature_names(expected: dict[str, list[str] | None], got: dict[str, list[str] | None], where: str) -> None:
     """Refuse a dataset whose features' names or their order differ from the checkpoint's (``expected``):
     a reordered ``environment_state`` would otherwise be read as the wrong objects."""
@@ -240,3 +247,32 @@ class EntityTokenEncoder(ObservationInputs, nn.Module):
         tokens.append(last[:, None])
         out = torch.cat(tokens, dim=1)
         return out.reshape(*lead_shape, *out.shape[1:])
+
+
+class PromptMemory(nn.Module):
+    """Per observation slot (each entity, each camera cell), a summary of what the prompt did with it.
+
+    Duan et al. 2017 give each block its own context from the demonstration. Here one network, shared by all
+    slots, reads at every prompt frame the slot's token, the robot's token, the action token and the frame's
+    place in the prompt (0 first, 1 last), and the result is max-pooled over the valid frames: a slot the
+    gripper closed on, or let go over, keeps that event, and with the place, when. The query steps add it to
+    the same slot's token, so the robot token's attention can pick "the one acted on in the prompt" in one
+    hop, for any object, in any combination. Nothing is declared and nothing but the action loss trains it.
+    """
+
+    def __init__(self, d_model: int, hidden: int):
+        super().__init__()
+        self.frame = _mlp(3 * d_model + 1, hidden, d_model)
+        self.out = nn.Linear(d_model, d_model)
+
+    def forward(self, obs_tokens: Tensor, act_tokens: Tensor, valid: Tensor) -> Tensor:
+        """Prompt tokens ``obs (G, M, K, D)`` (the robot's last), ``act (G, M, D)``, ``valid (G, M)`` ->
+        memory ``(G, K - 1, D)``, one per slot before the robot's."""
+        G, M, K, D = obs_tokens.shape
+        slots, robot = obs_tokens[:, :, :-1], obs_tokens[:, :, -1:]
+        n = valid.long().sum(1, keepdim=True).clamp(min=2) - 1
+        place = (valid.long().cumsum(1) - 1).clamp(min=0).float() / n  # (G, M): 0 at the first valid frame
+        x = torch.cat([slots, robot.expand(-1, -1, K - 1, -1), act_tokens[:, :, None].expand(-1, -1, K - 1, -1),
+                       place[:, :, None, None].expand(-1, -1, K - 1, 1)], dim=-1)
+        f = self.frame(x).masked_fill(~valid[:, :, None, None], float("-inf")).amax(1)
+        return self.out(torch.nan_to_num(f, neginf=0.0))  # a prompt with no valid frame summarises to out(0)

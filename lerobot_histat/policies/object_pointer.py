@@ -39,6 +39,8 @@ __all__ = ["ObjectPointer", "ObjectPointerError", "PromptMemberScorer", "group_m
 
 #: where the pointer's pick comes from (see the module docstring)
 POINTER_SOURCES = ("decoder", "prompt")
+# The pick's logits are computed by the caller (the entity pointer: from PromptMemory, policies/entity_tokens.py).
+EXTERNAL_SOURCE = "external"
 
 
 class ObjectPointerError(ValueError):
@@ -149,14 +151,14 @@ class ObjectPointer(nn.Module):
 
     def __init__(self, d_model: int, groups: list[list[list[int]]], source: str = "decoder", context_dim: int = 0):
         super().__init__()
-        if source not in POINTER_SOURCES:
+        if source not in (*POINTER_SOURCES, EXTERNAL_SOURCE):
             raise ValueError(f"unknown object pointer source {source!r}; valid: {', '.join(POINTER_SOURCES)}")
         for g, members in enumerate(groups):
             self.register_buffer(f"index_{g}", torch.tensor(members, dtype=torch.long), persistent=False)
         self.source = source
         if source == "decoder":
             self.logits = nn.ModuleList(nn.Linear(d_model, len(members)) for members in groups)
-        else:
+        elif source == "prompt":
             self.scorer = PromptMemberScorer(groups, context_dim)
         extra, hidden = sum(len(members[0]) for members in groups), 2 * d_model
         self.fuse = nn.Sequential(nn.Linear(d_model + extra, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
@@ -172,14 +174,14 @@ class ObjectPointer(nn.Module):
         if self.source == "decoder":
             return [head(h) for head in self.logits]
         if prompt_logits is None:
-            raise ValueError("this object pointer picks from the prompt (source 'prompt'): pass the prompt's "
-                             "logits (ICRT.pointer_logits of the prompt each sample reads)")
+            raise ValueError(f"this object pointer picks from the prompt (source {self.source!r}): pass the "
+                             "prompt's logits (ICRT.pointer_logits of the prompt each sample reads)")
         return [broadcast_logits(logits, h) for logits in prompt_logits]
 
     def prompt_logits(self, prompt: dict[str, Tensor], context_keys: list[str]) -> list[Tensor] | None:
         """Per group, logits ``(G, members)`` of a (normalised) prompt ``{environment_state, <context_keys>,
         is_pad}``; None for source ``"decoder"`` (its pick comes from the decoder state)."""
-        if self.source == "decoder":
+        if self.source != "prompt":
             return None
         context = torch.cat([prompt[k] for k in context_keys], dim=-1)
         return self.scorer(prompt[OBS_ENV_STATE], context, prompt["is_pad"])

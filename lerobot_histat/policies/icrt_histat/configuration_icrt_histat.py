@@ -82,6 +82,17 @@ class ICRTHistatConfig(PreTrainedConfig):
             ``policies/entity_tokens.py`` and docs/in_context.md.
         entity_chunk_size: with ``"entities"`` and no usable feature names, the state is cut into chunks of
             this many features (the log says which rule was chosen).
+        prompt_memory: with ``"entities"`` and prompts, each observation token (an entity, a camera cell)
+            of every query step also carries a summary of what the prompt did with that same entity or cell: one
+            network shared by all of them reads the entity's token, the robot's token and the action at each
+            prompt frame, max-pooled over the frames (Duan et al. 2017's per-block context). "The gripper closed
+            on this cube in the prompt" then sits on the cube's own token now, one attention hop from the
+            robot's token, instead of a match the decoder must find across frames (docs/in_context.md).
+        entity_pointer: with ``prompt_memory``, per kind of two or more alike entities (found from the names,
+            e.g. the cubes, the zones), the head also reads the features of exactly the one entity whose prompt
+            memory scores highest (``policies/object_pointer.py``'s pointer, straight-through argmax). Nothing is
+            declared and no task text is read: the groups come from the names, the scores from the prompt, and
+            only the action loss trains them. Attention blends; a grasp needs one cube's offset exactly.
         entity_layout, feature_names: filled from the dataset when the policy is built (the entities found and
             the input features' names) and saved with the checkpoint; a prompt dataset whose names or their
             order differ is refused.
@@ -205,6 +216,8 @@ class ICRTHistatConfig(PreTrainedConfig):
     # Observation tokens (policies/entity_tokens.py).
     observation_tokens: str = "step"
     entity_chunk_size: int = 8
+    prompt_memory: bool = False
+    entity_pointer: bool = False
     entity_layout: dict | None = None
     feature_names: dict | None = None
 
@@ -268,6 +281,16 @@ class ICRTHistatConfig(PreTrainedConfig):
         if self.observation_tokens not in OBSERVATION_TOKENS:
             _invalid(f"--policy.observation_tokens must be one of {', '.join(OBSERVATION_TOKENS)}, "
                      f"got {self.observation_tokens!r}")
+        if self.prompt_memory and (self.observation_tokens != "entities" or not self.use_prompt):
+            _invalid("--policy.prompt_memory=true summarises the prompt per observation token, so it needs "
+                     "--policy.observation_tokens=entities and --policy.use_prompt=true; got observation_tokens="
+                     f"{self.observation_tokens!r}, use_prompt={self.use_prompt}")
+        if self.entity_pointer and not self.prompt_memory:
+            _invalid("--policy.entity_pointer=true picks from the prompt's memory per entity: add "
+                     "--policy.prompt_memory=true (with --policy.observation_tokens=entities)")
+        if self.entity_pointer and self.object_pointer_groups:
+            _invalid("--policy.entity_pointer=true finds its groups from the feature names; drop "
+                     "--policy.object_pointer_groups (the declared pointer), or the entity pointer")
         # With entity tokens the tokens per step depend on the dataset: the model checks when it is built.
         need = 2 * ((self.max_prompt_steps if self.use_prompt else 0) + self.n_query_steps)
         if self.max_seq_len is not None and self.observation_tokens == "step" and need > self.max_seq_len:

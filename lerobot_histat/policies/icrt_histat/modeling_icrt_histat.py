@@ -45,11 +45,15 @@ from lerobot_histat.policies.icrt_histat.configuration_icrt_histat import (
 )
 from lerobot_histat.policies.icrt_histat.processor_icrt_histat import ACTION_TIMESTAMPS, PROMPT_INDEX
 from lerobot_histat.policies.icrt_histat.prompts import PromptLibrary, PromptSource, split_prompt
-from lerobot_histat.policies.icrt_histat.rollout import ChunkEnsembler, ICRTRollout, interleave, predict_chunk
+from lerobot_histat.policies.icrt_histat.rollout import (
+    ChunkEnsembler, ICRTRollout, PromptReadout, interleave, predict_chunk,
+)
 from lerobot_histat.policies.config_utils import check_config_class, check_dataset_features, resolve_env_state_kept
 from lerobot_histat.policies.model_card import build_model_card
-from lerobot_histat.policies.object_pointer import ObjectPointer, resolve_groups, task_labels
-from lerobot_histat.policies.entity_tokens import EntityLayout, EntityTokenEncoder, find_entities
+from lerobot_histat.policies.object_pointer import EXTERNAL_SOURCE, ObjectPointer, resolve_groups, task_labels
+from lerobot_histat.policies.entity_tokens import (
+    EntityLayout, EntityTokenEncoder, PromptMemory, alike_groups, find_entities,
+)
 from lerobot_histat.policies.observation_checks import check_observation
 from lerobot_histat.policies.observation_encoder import ObservationEncoder, mlp
 from lerobot_histat.policies.vision_trunks import make_trunk
@@ -151,6 +155,20 @@ class ICRT(nn.Module):
             context_dim = sum(config.input_features[k].shape[0] for k in self.pointer_context_keys[:-1]) + self.action_dim
             self.pointer = ObjectPointer(config.d_model, config.object_pointer_index, config.object_pointer_source,
                                          context_dim)
+        self.prompt_memory = PromptMemory(config.d_model, config.state_hidden_dim) if config.prompt_memory else None
+        self.pointer_slots: list[Tensor] | None = None  # the entity pointer's groups, as positions in the layout
+        if config.entity_pointer:
+            layout = EntityLayout.from_config(config.entity_layout)
+            groups = alike_groups(layout)
+            if not groups:
+                raise ValueError(f"--policy.entity_pointer=true found no kind of two or more alike entities in "
+                                 f"observation.environment_state ({layout.describe()}); there is nothing to pick "
+                                 "from: drop --policy.entity_pointer")
+            kept = config.env_state_index  # the layout indexes the kept features (--policy.env_state_kept)
+            features = [[[kept[i] if kept else i for i in layout.entities[j].index] for j in g] for g in groups]
+            self.pointer = ObjectPointer(config.d_model, features, EXTERNAL_SOURCE)
+            self.pointer_slots = [torch.tensor(g) for g in groups]
+            self.pointer_score = nn.ModuleList(nn.Linear(config.d_model, 1) for _ in groups)
         self.head = mlp(config.d_model, config.head_hidden_dim, config.chunk_size * self.action_dim)
 
     # -- tokens --------------------------------------------------------------------------------------
@@ -160,8 +178,9 @@ class ICRT(nn.Module):
         return check_observation({k: tuple(self.config.input_features[k].shape) for k in self.obs_encoder.keys},
                                  obs, lead=lead)
 
-    def observation_tokens(self, obs: dict[str, Tensor], lead: int = 2) -> Tensor:
-        """Observations ``{key: (*lead, ...)}`` -> tokens ``(*lead, obs_tokens, D)``."""
+    def observation_tokens(self, obs: dict[str, Tensor], lead: int = 2, memory: Tensor | None = None) -> Tensor:
+        """Observations ``{key: (*lead, ...)}`` -> tokens ``(*lead, obs_tokens, D)``; ``memory (B, obs_tokens - 1,
+        D)``: the prompt's summary per slot (:class:`PromptMemory`), added to every step's slots but the robot's."""
         obs = {k: obs[k] for k in self.obs_encoder.keys}
         if self.env_state_index is not None:  # --policy.env_state_kept: only those features are read
             obs[OBS_ENV_STATE] = obs[OBS_ENV_STATE].index_select(-1, self.env_state_index)
@@ -171,7 +190,12 @@ class ICRT(nn.Module):
             for k in self.state_keys:
                 obs[k] = obs[k] + self.config.state_noise_std * torch.randn_like(obs[k])
         tokens = self.obs_encoder(obs, lead=lead)
-        return tokens if tokens.ndim == lead + 2 else tokens.unsqueeze(-2)
+        tokens = tokens if tokens.ndim == lead + 2 else tokens.unsqueeze(-2)
+        if memory is not None:
+            B, K = memory.shape[0], memory.shape[1]
+            mem = memory.reshape(B, *([1] * (lead - 1)), K, memory.shape[-1])
+            tokens = torch.cat([tokens[..., :K, :] + mem, tokens[..., K:, :]], dim=-2)
+        return tokens
 
     def action_tokens(self, actions: Tensor, n: int, timestamps: Tensor | None = None,
                       is_pad: Tensor | None = None, with_losses: bool = True
@@ -193,14 +217,22 @@ class ICRT(nn.Module):
         return torch.cat([x[:, :1].expand(-1, L - 1, *x.shape[2:]), x], dim=1) if L > 1 else x
 
     def prompt_tokens(self, prompt: dict[str, Tensor], with_losses: bool = True
-                      ) -> tuple[Tensor, Tensor, TokenizerOutput | None]:
+                      ) -> tuple[Tensor, Tensor, TokenizerOutput | None, PromptReadout]:
         """Normalised prompt features ``(G, M, ...)`` (+ ``timestamps``, ``is_pad``) -> tokens ``(G, 2M, D)``,
-        their validity ``(G, 2M)`` and the tokenizer output."""
+        their validity ``(G, 2M)``, the tokenizer output, and what the queries read from the prompt besides the
+        decoder's cache (:class:`~.rollout.PromptReadout`)."""
         pad = prompt["is_pad"]
         obs = self.observation_tokens(prompt)
         act, out = self.action_tokens(self.with_history(prompt[ACTION]), pad.shape[1],
                                       self.with_history(prompt["timestamps"]), self.with_history(pad), with_losses)
-        return interleave(obs, act), (~pad).repeat_interleave(self.tokens_per_step, dim=1), out
+        memory = self.prompt_memory(obs, act, ~pad) if self.prompt_memory is not None else None
+        if self.pointer_slots is not None:  # the entity pointer: each member scored from its prompt memory
+            logits = [score(memory[:, slots.to(memory.device)]).squeeze(-1)
+                      for score, slots in zip(self.pointer_score, self.pointer_slots, strict=True)]
+        else:
+            logits = self.pointer_logits(prompt)
+        readout = PromptReadout(logits, memory)
+        return interleave(obs, act), (~pad).repeat_interleave(self.tokens_per_step, dim=1), out, readout
 
     # -- decoder -------------------------------------------------------------------------------------
     def forward(self, query: Tensor, query_valid: Tensor, prompt: Tensor | None = None,
@@ -398,14 +430,7 @@ class ICRTHistatPolicy(PreTrainedPolicy):
         q_valid = ~obs_pad if obs_pad is not None else torch.ones(B, N, dtype=torch.bool, device=device)
         ts = batch.get(ACTION_TIMESTAMPS)
 
-        # Query: o_1, a_1, ..., o_N (the last action token would be seen by no prediction).
-        q_obs = m.observation_tokens(batch)
-        q_act, q_out = m.action_tokens(actions[:, : L - 1 + N], N, None if ts is None else ts[:, : L - 1 + N],
-                                       act_pad[:, : L - 1 + N])
-        query = interleave(q_obs, q_act)[:, :-1]
-        query_valid = q_valid.repeat_interleave(m.tokens_per_step, dim=1)[:, :-1]
-        tok_outs = [(q_out, float(q_valid.sum()))]
-
+        readout = PromptReadout()
         if cfg.use_prompt:
             if PROMPT_INDEX not in batch:
                 raise ValueError(
@@ -414,14 +439,22 @@ class ICRTHistatPolicy(PreTrainedPolicy):
                     "pre-processor (lerobot-train does), or set --policy.use_prompt=false"
                 )
             prompt = split_prompt(batch)
-            p_x, p_valid, p_out = m.prompt_tokens(prompt)
+            p_x, p_valid, p_out, readout = m.prompt_tokens(prompt)
+            readout = readout.select(batch[PROMPT_INDEX])  # per query sample, its prompt's row
+
+        # Query: o_1, a_1, ..., o_N (the last action token would be seen by no prediction).
+        q_obs = m.observation_tokens(batch, memory=readout.memory)
+        q_act, q_out = m.action_tokens(actions[:, : L - 1 + N], N, None if ts is None else ts[:, : L - 1 + N],
+                                       act_pad[:, : L - 1 + N])
+        query = interleave(q_obs, q_act)[:, :-1]
+        query_valid = q_valid.repeat_interleave(m.tokens_per_step, dim=1)[:, :-1]
+        tok_outs = [(q_out, float(q_valid.sum()))]
+        if cfg.use_prompt:
             tok_outs.append((p_out, float((~prompt["is_pad"]).sum())))
             h = m(query, query_valid, p_x, p_valid, batch[PROMPT_INDEX])
-            p_logits = m.pointer_logits(prompt)
-            if p_logits is not None:
-                p_logits = [logits[batch[PROMPT_INDEX]] for logits in p_logits]
         else:
-            h, p_logits = m(query, query_valid), None
+            h = m(query, query_valid)
+        p_logits = readout.pointer_logits
         h_obs = h[:, m.obs_tokens - 1:: m.tokens_per_step]  # at each step's last observation token (B, N, D)
         pred = m.chunks(h_obs, batch, p_logits)  # (B, N, C, A)
 
@@ -434,7 +467,7 @@ class ICRTHistatPolicy(PreTrainedPolicy):
 
         tok_loss, tok_info = weighted_tokenizer_losses(tok_outs)
         info = {"l1_loss": float(l1.detach()), **tok_info}
-        if m.pointer is not None and cfg.object_pointer_label_weight > 0:
+        if m.pointer is not None and cfg.object_pointer_groups and cfg.object_pointer_label_weight > 0:
             if "task" not in batch:
                 raise ValueError("the object pointer's training loss needs each sample's task text (batch['task'], "
                                  "which LeRobotDataset provides); or set --policy.object_pointer_label_weight=0")

@@ -23,6 +23,7 @@ from torch import Tensor
 from lerobot_histat.datasets.prompt_bank import PromptBank, PromptBankError
 from lerobot_histat.policies.entity_tokens import FeatureNamesMismatchError, check_feature_names
 from lerobot_histat.policies.icrt_histat.configuration_icrt_histat import ACTION, ICRTHistatConfig
+from lerobot_histat.policies.icrt_histat.rollout import PromptReadout
 from lerobot_histat.policies.icrt_histat.processor_icrt_histat import (
     PROMPT,
     find_prompt_normalizer,
@@ -324,14 +325,14 @@ class PromptSource:
                 rows.append(cands[0])
         return torch.tensor(rows, dtype=torch.long)
 
-    def tokens(self, model, batch: dict[str, Any], n: int, device) -> tuple[Tensor, Tensor, list[Tensor] | None]:
+    def tokens(self, model, batch: dict[str, Any], n: int, device) -> tuple[Tensor, Tensor, PromptReadout]:
         """Prompt tokens ``(n, P, d_model)`` and validity ``(n, P)`` of the chosen rows (empty without prompts),
-        and the object pointer's logits of those prompts (None unless the pointer picks from the prompt)."""
+        and what else the queries read from those prompts (:class:`~.rollout.PromptReadout`)."""
         if not self.config.use_prompt:
             return (torch.zeros(n, 0, self.config.d_model, device=device),
-                    torch.zeros(n, 0, dtype=torch.bool, device=device), None)
+                    torch.zeros(n, 0, dtype=torch.bool, device=device), PromptReadout())
         rows = self.choose(batch, n).to(device)
         lib, _ = self.candidates(batch, device)
         prompt = {k: v.index_select(0, rows) for k, v in split_prompt(lib).items() if isinstance(v, Tensor)}
-        p_x, p_valid, _ = model.prompt_tokens(prompt, with_losses=False)
-        return p_x, p_valid, model.pointer_logits(prompt)
+        p_x, p_valid, _, readout = model.prompt_tokens(prompt, with_losses=False)
+        return p_x, p_valid, readout

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -20,8 +20,23 @@ from torch import Tensor
 from lerobot_histat.policies.transformer import RolloutContext
 
 ACTION = "action"
-# (batch size, device) -> prompt tokens, their validity, the object pointer's logits of the prompts (or None)
-PromptTokens = Callable[[int, torch.device], tuple[Tensor, Tensor, "list[Tensor] | None"]]
+
+
+class PromptReadout(NamedTuple):
+    """What a query reads from its prompt besides the decoder's cache, one row per prompt (None: the policy has
+    no such part)."""
+
+    pointer_logits: list[Tensor] | None = None  # the object pointer's per-group logits (G, members)
+    memory: Tensor | None = None  # (G, slots, D): per observation slot, what the prompt did with it
+
+    def select(self, rows: Tensor) -> PromptReadout:
+        """The rows ``rows`` (one per query sample)."""
+        return PromptReadout(None if self.pointer_logits is None else [p[rows] for p in self.pointer_logits],
+                             None if self.memory is None else self.memory[rows])
+
+
+# (batch size, device) -> prompt tokens, their validity, and the prompts' readout
+PromptTokens = Callable[[int, torch.device], tuple[Tensor, Tensor, PromptReadout]]
 
 
 def interleave(*parts: Tensor) -> Tensor:
@@ -86,20 +101,20 @@ class ICRTRollout:
         coeff = self.config.temporal_ensemble_coeff
         self._ensembler = ChunkEnsembler(coeff, self.config.chunk_size) if coeff is not None else None
         self._steps = 0
-        self._pointer_logits: list[Tensor] | None = None  # the object pointer's pick from this rollout's prompts
+        self._readout = PromptReadout()  # what this rollout's prompts give besides their tokens
 
     def step(self, model, obs: dict[str, Tensor], prompt_tokens: PromptTokens) -> Tensor:
         """The normalised action ``(B, A)`` for the observation ``obs`` (``(B, ...)`` per key)."""
         B = next(iter(obs.values())).shape[0]
         if self.context is None:
             self.context = RolloutContext(model.decoder, self.config.n_query_steps, model.tokens_per_step)
-            p_x, p_valid, self._pointer_logits = prompt_tokens(B, next(iter(obs.values())).device)
+            p_x, p_valid, self._readout = prompt_tokens(B, next(iter(obs.values())).device)
             self.context.start(p_x, p_valid)
         elif self.context.batch_size != B:
             raise ValueError(f"batch size changed from {self.context.batch_size} to {B} mid-rollout; call reset()")
         self._pending_obs.append(obs)
         if self._steps % self.config.n_action_steps == 0:  # a new chunk every n_action_steps steps
-            chunk = model.chunks(self._flush(model)[:, -1], obs, self._pointer_logits)
+            chunk = model.chunks(self._flush(model)[:, -1], obs, self._readout.pointer_logits)
             if self._ensembler is not None:
                 self._ensembler.add(chunk)
             else:
@@ -113,7 +128,7 @@ class ICRTRollout:
     def _flush(self, model) -> Tensor:
         """Append the pending ``[a_s, o_s+1, ..., a_t-1, o_t]`` to the context; their decoder outputs."""
         obs = {k: torch.stack([o[k] for o in self._pending_obs], dim=1) for k in self._pending_obs[0]}
-        tokens = model.observation_tokens(obs)  # (B, T, K, D)
+        tokens = model.observation_tokens(obs, memory=self._readout.memory)  # (B, T, K, D)
         if not self._pending_actions:
             tokens = tokens.flatten(1, 2)
         else:
@@ -137,13 +152,14 @@ def predict_chunk(model, config, obs: dict[str, Tensor], batch: dict[str, Any], 
         obs = {k: v[:, None] for k, v in obs.items()}
     T = next(iter(obs.values())).shape[1]
     keep = min(T, config.n_query_steps)
-    o_tok = model.observation_tokens({k: v[:, T - keep:] for k, v in obs.items()})
+    B = next(iter(obs.values())).shape[0]
+    p_x, p_valid, readout = prompt_tokens(B, next(iter(obs.values())).device)
+    o_tok = model.observation_tokens({k: v[:, T - keep:] for k, v in obs.items()}, memory=readout.memory)
     if keep > 1:
         a_tok, _ = model.action_tokens(model.with_history(batch[ACTION][:, -(keep - 1):]), keep - 1, with_losses=False)
         query = torch.cat([interleave(o_tok[:, :-1], a_tok), o_tok[:, -1]], dim=1)
     else:
         query = o_tok[:, -1]
     valid = torch.ones(query.shape[:2], dtype=torch.bool, device=query.device)
-    p_x, p_valid, pointer_logits = prompt_tokens(query.shape[0], query.device)
     return model.chunks(model(query, valid, p_x, p_valid)[:, -1], {k: v[:, -1] for k, v in obs.items()},
-                        pointer_logits)
+                        readout.pointer_logits)
