@@ -19,6 +19,7 @@ from lerobot_histat.policies.entity_tokens import (
     EntityTokenEncoder,
     FeatureNamesMismatchError,
     PromptMemory,
+    alike_groups,
     check_feature_names,
     find_entities,
 )
@@ -44,6 +45,8 @@ def test_cube_to_zone_names_give_one_entity_per_cube_and_zone():
                                                                      for i in first.index]
     assert sorted(i for e in layout.entities for i in e.index) == list(range(len(names)))
     assert EntityLayout.from_config(json.loads(json.dumps(layout.to_config()))) == layout
+    # the entity pointer's groups, found, not declared: the cubes and the zones
+    assert alike_groups(layout) == [[0, 1, 2], [3, 4, 5]]
 
 
 def test_single_object_tasks_and_other_layouts():
@@ -51,6 +54,7 @@ def test_single_object_tasks_and_other_layouts():
     layout = find_entities(pick, len(pick))
     assert [(e.name, len(e.index)) for e in layout.entities] == [("cube_pose", 7), ("goal_pos", 3)]
     assert len(set(e.kind for e in layout.entities)) == 2  # nothing repeats: no shared encoder
+    assert alike_groups(layout) == []  # nothing to pick from (the entity pointer refuses this layout)
     # a repeated layout found wherever the differing word sits, and objects that appear in one block only
     names = [f"obj_{c}_{a}" for c in ("a", "b") for a in "xyz"] + ["door_angle", "door_open"]
     layout = find_entities(names, len(names))
