@@ -223,7 +223,7 @@ def test_policy_with_prompt_memory_trains_it_reads_it_at_inference_and_saves_it(
     policy = make_policy(cfg, ds_meta=ds.meta)
     if entity_pointer:
         # the six synthetic entities are one kind: one group, found from the names, of all six
-        assert [len(g) for g in policy.model.pointer_slots] == [6]
+        assert policy.model.n_entity_groups == 1 and policy.model.slots_0.tolist() == list(range(6))
         torch.nn.init.normal_(policy.model.pointer.fuse[-1].weight)  # (zero at init: the picks enter as they help)
     pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
     from lerobot.datasets.factory import resolve_delta_timestamps

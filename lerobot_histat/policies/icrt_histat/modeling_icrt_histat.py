@@ -156,7 +156,7 @@ class ICRT(nn.Module):
             self.pointer = ObjectPointer(config.d_model, config.object_pointer_index, config.object_pointer_source,
                                          context_dim)
         self.prompt_memory = PromptMemory(config.d_model, config.state_hidden_dim) if config.prompt_memory else None
-        self.pointer_slots: list[Tensor] | None = None  # the entity pointer's groups, as positions in the layout
+        self.n_entity_groups = 0  # the entity pointer's groups (positions in the layout: buffers slots_<g>)
         if config.entity_pointer:
             layout = EntityLayout.from_config(config.entity_layout)
             groups = alike_groups(layout)
@@ -167,7 +167,9 @@ class ICRT(nn.Module):
             kept = config.env_state_index  # the layout indexes the kept features (--policy.env_state_kept)
             features = [[[kept[i] if kept else i for i in layout.entities[j].index] for j in g] for g in groups]
             self.pointer = ObjectPointer(config.d_model, features, EXTERNAL_SOURCE)
-            self.pointer_slots = [torch.tensor(g) for g in groups]
+            self.n_entity_groups = len(groups)
+            for g, slots in enumerate(groups):
+                self.register_buffer(f"slots_{g}", torch.tensor(slots, dtype=torch.long), persistent=False)
             self.pointer_score = nn.ModuleList(nn.Linear(config.d_model, 1) for _ in groups)
         self.head = mlp(config.d_model, config.head_hidden_dim, config.chunk_size * self.action_dim)
 
@@ -226,12 +228,7 @@ class ICRT(nn.Module):
         act, out = self.action_tokens(self.with_history(prompt[ACTION]), pad.shape[1],
                                       self.with_history(prompt["timestamps"]), self.with_history(pad), with_losses)
         memory = self.prompt_memory(obs, act, ~pad) if self.prompt_memory is not None else None
-        if self.pointer_slots is not None:  # the entity pointer: each member scored from its prompt memory
-            logits = [score(memory[:, slots.to(memory.device)]).squeeze(-1)
-                      for score, slots in zip(self.pointer_score, self.pointer_slots, strict=True)]
-        else:
-            logits = self.pointer_logits(prompt)
-        readout = PromptReadout(logits, memory)
+        readout = PromptReadout(self.pointer_logits(prompt, memory), memory)
         return interleave(obs, act), (~pad).repeat_interleave(self.tokens_per_step, dim=1), out, readout
 
     # -- decoder -------------------------------------------------------------------------------------
@@ -251,9 +248,13 @@ class ICRT(nn.Module):
             cache, start = cache.gather(prompt_index), start[prompt_index]
         return self.decoder(query, positions(query_valid, start), query_valid, cache=cache)
 
-    def pointer_logits(self, prompt: dict[str, Tensor] | None) -> list[Tensor] | None:
+    def pointer_logits(self, prompt: dict[str, Tensor] | None, memory: Tensor | None = None) -> list[Tensor] | None:
         """The object pointer's per-group logits ``(G, members)`` from normalised prompts (``prompt_tokens``'
-        input), for a pointer that picks from the prompt; None otherwise."""
+        input), for a pointer that picks from the prompt; None otherwise. The entity pointer scores each
+        member from its :class:`PromptMemory` ``memory (G, slots, D)``."""
+        if self.n_entity_groups:
+            return [score(memory[:, getattr(self, f"slots_{g}")]).squeeze(-1)
+                    for g, score in enumerate(self.pointer_score)]
         if self.pointer is None or prompt is None:
             return None
         return self.pointer.prompt_logits(prompt, self.pointer_context_keys)
