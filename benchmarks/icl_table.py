@@ -33,17 +33,14 @@ cell whose file exists is not rerun (delete it to measure again).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
-import time
 from pathlib import Path
 
-from lerobot_histat.bench.machine import machine_info
-from lerobot_histat.datasets.fingerprint import dataset_fingerprint
-
+from lerobot_histat.bench import prompt_table
 from lerobot_histat.bench.loading import load_for_eval as load
-from lerobot_histat.metrics.prompt_following import family_env_config as env_config
+from lerobot_histat.bench.prompt_table import cell_path  # noqa: F401  (the table's cell files; tests read it here)
+from lerobot_histat.bench.prompt_table import fmt_share, split_list
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
 from lerobot_histat.metrics.prompt_following import (
     EpisodeOutcome,
@@ -53,6 +50,7 @@ from lerobot_histat.metrics.prompt_following import (
     run_prompted_episodes,
     summarise,
 )
+from lerobot_histat.metrics.prompt_following import family_env_config as env_config
 
 COLUMNS = {"trained": CUBE_TO_ZONE.train, "held_out": CUBE_TO_ZONE.held_out}
 ROWS = {
@@ -67,22 +65,11 @@ ROWS = {
 
 def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--checkpoint", help="icrt_histat checkpoint (pretrained_model folder)")
-    p.add_argument("--bc_checkpoint", help="icrt_histat checkpoint trained with --policy.use_prompt=false")
-    p.add_argument("--oracle_checkpoint", help="checkpoint trained on data recorded with --env.task_in_state=true")
-    p.add_argument("--prompt_root", required=True, help="LeRobotDataset of prompt demonstrations of all 9 pairs")
-    p.add_argument("--prompt_repo_id", default="local/icl_prompts")
-    p.add_argument("--rows", default="right_prompt,other_prompt,bc,oracle,replay")
-    p.add_argument("--columns", default="trained,held_out",
-                   help="which columns to measure now (two processes can share a --work_dir, one column each)")
-    p.add_argument("--episodes", type=int, default=50, help="episodes per cell (at least)")
-    p.add_argument("--seeds", choices=("test", "validation"), default="test")
-    p.add_argument("--batch_size", type=int, default=10)
-    p.add_argument("--full_length", action="store_true",
-                   help="run every episode to the env's full length (no stop at the first placement) and report, "
-                        "of the episodes that placed the prompt's pair, the share still placed at the end")
-    p.add_argument("--work_dir", default="outputs/icl/table")
-    p.add_argument("--out", default="results/icl/table.json")
+    prompt_table.add_table_arguments(
+        p, rows="right_prompt,other_prompt,bc,oracle,replay", work_dir="outputs/icl/table",
+        out="results/icl/table.json", prompt_help="LeRobotDataset of prompt demonstrations of all 9 pairs",
+        full_length_help="run every episode to the env's full length (no stop at the first placement) and "
+                         "report, of the episodes that placed the prompt's pair, the share still placed at the end")
     return p.parse_args(argv)
 
 
@@ -98,11 +85,6 @@ def seeds_for(column: str, row: str, k: int, n: int, a) -> list[int]:
     if row in INDEPENDENT_ROWS:
         return independent_rollout_seeds(a.seeds, column != "trained", k, n)
     return CUBE_TO_ZONE.rollout_seeds(a.seeds, column != "trained", k, n)
-
-
-def cell_path(work: Path, row: str, column: str, full_length: bool) -> Path:
-    """Where a cell's outcomes are kept (full-length cells apart, so neither resumes from the other)."""
-    return work / f"{row}_{column}{'_full_length' if full_length else ''}.json"
 
 
 def measure_cell(row: str, column: str, a, models: dict, prompt_actions: dict) -> list[EpisodeOutcome]:
@@ -132,31 +114,18 @@ def measure_cell(row: str, column: str, a, models: dict, prompt_actions: dict) -
 
 def prompt_demos(a) -> tuple[object, dict]:
     """The prompt dataset and its actions per task (for the replay row)."""
-    import numpy as np
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    ds = LeRobotDataset(a.prompt_repo_id, root=a.prompt_root)
-    eps = ds.meta.episodes.with_format("numpy")
-    actions = np.asarray(ds.hf_dataset.with_format("numpy")["action"], dtype=np.float32)
-    by_task: dict[str, list] = {}
-    for tasks, start, end in zip(eps["tasks"], eps["dataset_from_index"], eps["dataset_to_index"], strict=True):
-        by_task.setdefault(CUBE_TO_ZONE.by_description(str(tasks[0])).task, []).append(actions[start:end])
-    return ds, by_task
+    return prompt_table.prompt_actions_by_task(a.prompt_repo_id, a.prompt_root,
+                                               lambda text: CUBE_TO_ZONE.by_description(text).task)
 
 
 def markdown(cells: dict, a) -> str:
-    def fmt(s: dict, key: str) -> str:
-        r = s[key]
-        n = r.get("n", s["n"])
-        return f"{r['k']}/{n} = {100 * r['rate']:.0f}% ({100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f}%)"
-
     def stays(s: dict) -> str:
         if "still_done_at_end" not in s:
             return ""
         if not s["still_done_at_end"]["n"]:
             return f"; placed the prompt's pair at some step 0/{s['n']} (none to stay done)"
         return (f"; placed the prompt's pair at some step {s['completed_prompt_task']['k']}/{s['n']}, "
-                f"still placed at the end {fmt(s, 'still_done_at_end')}")
+                f"still placed at the end {fmt_share(s, 'still_done_at_end')}")
 
     lines = ["| row | trained pairs | held-out pairs |", "|---|---|---|"]
     for row, label in ROWS.items():
@@ -166,29 +135,27 @@ def markdown(cells: dict, a) -> str:
             if s is None:
                 vals.append("not run")
             elif row.startswith("other_prompt"):
-                vals.append(f"follows the prompt {fmt(s, 'followed_prompt')}; does the env's task "
-                            f"{fmt(s, 'did_env_task')}{stays(s)}")
+                vals.append(f"follows the prompt {fmt_share(s, 'followed_prompt')}; does the env's task "
+                            f"{fmt_share(s, 'did_env_task')}{stays(s)}")
             else:
-                vals.append(fmt(s, "did_env_task") + stays(s))
+                vals.append(fmt_share(s, "did_env_task") + stays(s))
         lines.append(f"| {label} | {vals[0]} | {vals[1]} |")
     return "\n".join(lines)
 
 
 def data_fingerprints(a) -> dict:
-    """Fingerprints of the prompt dataset and of each checkpoint's training dataset (from its
-    ``train_config.json``), so that a later analysis knows which data a figure came from."""
-    roots = {"prompts": a.prompt_root}
-    for name, ckpt in (("icrt", a.checkpoint), ("bc", a.bc_checkpoint), ("oracle", a.oracle_checkpoint)):
-        cfg = Path(ckpt or "") / "train_config.json"
-        if ckpt and cfg.is_file():
-            roots[f"{name}_training"] = (json.loads(cfg.read_text()).get("dataset") or {}).get("root")
-    out = {}
-    for name, root in roots.items():
-        try:
-            out[name] = {"root": root, **dataset_fingerprint(root)} if root else None
-        except FileNotFoundError as e:
-            out[name] = {"root": root, "error": str(e)}
-    return out
+    """Fingerprints of the prompt dataset and of each checkpoint's training dataset
+    (``lerobot_histat.bench.prompt_table.data_fingerprints``)."""
+    return prompt_table.data_fingerprints(a)
+
+
+def report_line(row: str, col: str, s: dict, outcomes: list) -> str:
+    line = (f"{ROWS[row]:<45} {col:<9} {s['did_env_task']['k']}/{len(outcomes)} did the env's task, "
+            f"{s['followed_prompt']['k']} followed the prompt")
+    if "still_done_at_end" in s:
+        line += (f", {s['completed_prompt_task']['k']} placed the prompt's pair, "
+                 f"{s['still_done_at_end']['k']} of them still at the end")
+    return line
 
 
 def main(argv=None) -> int:
@@ -196,64 +163,29 @@ def main(argv=None) -> int:
     a = parse_args(argv)
     work = Path(a.work_dir)
     work.mkdir(parents=True, exist_ok=True)
-    rows = [r.strip() for r in a.rows.split(",") if r.strip()]
+    rows = split_list(a.rows)
     unknown = [r for r in rows if r not in ROWS]
     if unknown:
         raise SystemExit(f"unknown rows {unknown}; choose from {list(ROWS)}")
     need = {**{r: "checkpoint" for r in PROMPTED_ROWS}, "bc": "bc_checkpoint", "oracle": "oracle_checkpoint"}
     rows = [r for r in rows if r not in need or getattr(a, need[r])]
     prompt_ds, prompt_actions = prompt_demos(a)
-    models: dict = {}
-    if a.checkpoint:
-        models["icrt"] = load(a.checkpoint)
-        # every prompt demonstration of every pair (other layouts than any rollout's), one drawn per env
-        models["icrt"][0].use_prompts(prompt_ds, episodes=list(range(prompt_ds.meta.total_episodes)))
-        models["icrt"][0].config.prompt_sampling = "random"
-    if a.bc_checkpoint:
-        models["bc"] = load(a.bc_checkpoint)
-    if a.oracle_checkpoint:
-        models["oracle"] = load(a.oracle_checkpoint)
-    cells, timing = {}, {}
-    measure_now = [c.strip() for c in a.columns.split(",") if c.strip()]
-    for row in rows:
-        for col in COLUMNS:
-            if row == "oracle" and col == "held_out":
-                continue  # the oracle never saw a held-out pair's id
-            path = cell_path(work, row, col, a.full_length)
-            if not path.exists() and col not in measure_now:
-                continue
-            if path.exists():
-                outcomes = [EpisodeOutcome(**o) for o in json.loads(path.read_text())["episodes"]]
-            else:
-                t0 = time.perf_counter()
-                outcomes = measure_cell(row, col, a, models, prompt_actions)
-                timing[f"{row}_{col}"] = time.perf_counter() - t0
-                path.write_text(json.dumps({"episodes": [o.__dict__ for o in outcomes],
-                                            "seconds": timing[f"{row}_{col}"], "full_length": a.full_length,
-                                            "seeds": a.seeds}, indent=0))
-            cells[f"{row}_{col}"] = s = summarise(outcomes)
-            line = (f"{ROWS[row]:<45} {col:<9} {s['did_env_task']['k']}/{len(outcomes)} did the env's task, "
-                    f"{s['followed_prompt']['k']} followed the prompt")
-            if "still_done_at_end" in s:
-                line += (f", {s['completed_prompt_task']['k']} placed the prompt's pair, "
-                         f"{s['still_done_at_end']['k']} of them still at the end")
-            print(line, flush=True)
+    # every prompt demonstration of every pair (other layouts than any rollout's), one drawn per env
+    models = prompt_table.load_models(a, load, prompt_ds)
+    cells, timing = prompt_table.measure_cells(
+        rows, COLUMNS, work=work, full_length=a.full_length, measure_now=split_list(a.columns),
+        measure=lambda row, col: measure_cell(row, col, a, models, prompt_actions), outcome_type=EpisodeOutcome,
+        summarise=summarise, meta={"full_length": a.full_length, "seeds": a.seeds},
+        skip=lambda row, col: row == "oracle" and col == "held_out",  # the oracle never saw a held-out pair's id
+        report=report_line)
     table = markdown(cells, a)
     print("\n" + table)
     result = {
-        "command": "python benchmarks/icl_table.py " + " ".join(sys.argv[1:] if argv is None else argv),
-        "machine": machine_info(),  # with the git commit
-        "data": data_fingerprints(a),
-        "seeds": a.seeds, "full_length": a.full_length,
+        **prompt_table.result_header("benchmarks/icl_table.py", argv, a, data_fingerprints),
         "split": {"train": CUBE_TO_ZONE.train_pairs, "held_out": CUBE_TO_ZONE.held_out_pairs},
-        "checkpoints": {"icrt": a.checkpoint, "bc": a.bc_checkpoint, "oracle": a.oracle_checkpoint},
-        "prompt_root": a.prompt_root, "cells": cells, "seconds_measured_now": timing, "markdown": table,
+        "cells": cells, "seconds_measured_now": timing, "markdown": table,
     }
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1))
-    out.with_suffix(".md").write_text(table + "\n")
-    print(f"\nwrote {out} and {out.with_suffix('.md')}")
+    prompt_table.write_result(a.out, result, table)
     return 0
 
 

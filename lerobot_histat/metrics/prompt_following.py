@@ -28,28 +28,28 @@ that a row measured on them is evidence independent of the right-prompt row's.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE, TaskVariant
-from lerobot_histat.metrics.stats import wilson, wilson_interval
-from lerobot_histat.seeds import seeds as range_seeds
+from lerobot_histat.metrics.rollouts import (  # noqa: F401  (INDEPENDENT_OFFSET...: this module's names too)
+    INDEPENDENT_OFFSET,
+    ROLLOUT_RANGES,
+    SEEDS_PER_PAIR,
+    independent_rollout_seeds,
+    other_variant,
+    replay_records,
+    rollout_records,
+    share,
+)
+from lerobot_histat.metrics.stats import wilson_interval
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["EpisodeOutcome", "named_cube_to_zone_cm", "run_prompted_episodes", "replay_prompts", "summarise",
            "other_pair", "independent_rollout_seeds", "track_episode"]
-
-#: :func:`independent_rollout_seeds`: offset into each column's block of its range (the trained pairs' block
-#: starts at 0, the held-out pairs' at 50000, as in ``TaskFamily.rollout_seeds``), and seeds per pair at most
-INDEPENDENT_OFFSET = 20_000
-SEEDS_PER_PAIR = 1_000
-#: the ranges rollouts may use (choices on validation, reported figures on test)
-ROLLOUT_RANGES = ("validation", "test")
 
 
 @dataclass
@@ -153,9 +153,13 @@ def family_env_config(task_in_state: bool = False):
     return ManiSkillEnvConfig(task=CUBE_TO_ZONE.train[0].task, obs_type="state", task_in_state=task_in_state)
 
 
-def _family_env_config(env_cfg, task: str):
-    """The env config for ``task``, running past success (we stop at the first placement ourselves)."""
-    return dataclasses.replace(env_cfg, task=task, terminate_on_success=False, features={}, features_map={})
+def _placed_record(info: dict) -> np.ndarray:
+    """What the loops keep of a step: ``info["placed"]`` (3 x 3 booleans)."""
+    return np.asarray(info["placed"], dtype=bool)
+
+
+def _any_placed(placed: np.ndarray) -> bool:
+    return bool(np.any(placed))
 
 
 def run_prompted_episodes(policy, preprocessor, postprocessor, env_cfg, env_task: str, seeds: list[int],
@@ -165,62 +169,18 @@ def run_prompted_episodes(policy, preprocessor, postprocessor, env_cfg, env_task
     demonstration of ``prompt_task`` (the policy's active prompt library must hold one; None = the env's own
     task text chooses, as in lerobot-eval). The oracle and BC baselines ignore the prompt. The policy is
     always given the env's own task text (``observation["task"]``); ``prompt_task`` only picks the prompt.
+    The loop is :func:`lerobot_histat.metrics.rollouts.rollout_records`; a batch stops once every episode in
+    it placed some pair.
 
     ``full_length``: run every episode to the env's step limit instead of stopping at the first placement, and
     record whether the prompt's pair stays placed (:func:`track_episode`). ``prompt_seed``: seed the policy's
     prompt draws (``config.seed``, with ``prompt_sampling='random'``) with ``prompt_seed + i`` for the batch
     starting at the ``i``-th seed, instead of the policy's own seed at every batch: a row's own draws."""
-    from lerobot.envs.factory import make_env_pre_post_processors
-    from lerobot.envs.utils import preprocess_observation
-
-    cfg = _family_env_config(env_cfg, env_task)
-    env_pre, env_post = make_env_pre_post_processors(env_cfg=cfg, policy_cfg=policy.config)
     prompt_text = None if prompt_task is None else CUBE_TO_ZONE.variants[prompt_task].description
-    old_prompt_task = policy.config.prompt_task
-    old_seed = getattr(policy.config, "seed", None)
-    out: list[EpisodeOutcome] = []
-    envs = [cfg.make_single_env(render_mode=None) for _ in range(min(batch_size, len(seeds)))]
-    try:
-        policy.config.prompt_task = prompt_text if getattr(policy.config, "use_prompt", False) else None
-        for start in range(0, len(seeds), len(envs)):
-            chunk = seeds[start:start + len(envs)]
-            active = envs[:len(chunk)]
-            obs = [e.reset(seed=s)[0] for e, s in zip(active, chunk, strict=True)]
-            if prompt_seed is not None:
-                policy.config.seed = int(prompt_seed) + start  # the prompt sampler reseeds from it on reset()
-            policy.reset()
-            history: list[list[np.ndarray]] = [[] for _ in chunk]  # info["placed"] of every step run
-            ended = np.zeros(len(chunk), dtype=bool)  # the env ended the episode (step limit, failure)
-            done = np.zeros(len(chunk), dtype=bool)
-            for t in range(cfg.episode_length):
-                batch = {k: np.stack([o[k] for o in obs]) for k in obs[0] if k != "pixels"}
-                if "pixels" in obs[0]:
-                    batch["pixels"] = {c: np.stack([o["pixels"][c] for o in obs]) for c in obs[0]["pixels"]}
-                observation = preprocess_observation(batch)
-                observation["task"] = [e.task_description for e in active]
-                observation = preprocessor(env_pre(observation))
-                with torch.inference_mode():
-                    action = policy.select_action(observation)
-                action = env_post({"action": postprocessor(action)})["action"].to("cpu").numpy()
-                for i, env in enumerate(active):
-                    if ended[i]:
-                        continue
-                    o, _r, term, trunc, info = env.step(action[i])
-                    obs[i] = o
-                    history[i].append(np.asarray(info["placed"], dtype=bool))
-                    done[i] |= bool(np.any(info["placed"]))
-                    ended[i] = term or trunc
-                if ended.all() or (done.all() and not full_length):
-                    break
-            out += [track_episode(h, env_task, prompt_task, s, full_length)
-                    for s, h in zip(chunk, history, strict=True)]
-    finally:
-        policy.config.prompt_task = old_prompt_task
-        if prompt_seed is not None:
-            policy.config.seed = old_seed
-        for e in envs:
-            e.close()
-    return out
+    histories = rollout_records(policy, preprocessor, postprocessor, env_cfg, env_task, seeds,
+                                record=_placed_record, reached=_any_placed, prompt_text=prompt_text,
+                                batch_size=batch_size, full_length=full_length, prompt_seed=prompt_seed)
+    return [track_episode(h, env_task, prompt_task, s, full_length) for s, h in zip(seeds, histories, strict=True)]
 
 
 def replay_prompts(env_cfg, env_task: str, seeds: list[int], prompt_actions: list[np.ndarray],
@@ -229,27 +189,9 @@ def replay_prompts(env_cfg, env_task: str, seeds: list[int], prompt_actions: lis
     ``prompt_actions[i % len]``). ``full_length``: replay all of the demonstration's actions (up to the env's
     step limit; a demonstration is shorter, so its episode ends with its last action) instead of stopping at
     the first placement, and record whether the prompt's pair stays placed."""
-    cfg = _family_env_config(env_cfg, env_task)
-    env = cfg.make_single_env(render_mode=None)
-    out = []
-    try:
-        for i, seed in enumerate(seeds):
-            env.reset(seed=seed)
-            actions = prompt_actions[i % len(prompt_actions)]
-            history = []
-            for n in range(1, min(len(actions), cfg.episode_length) + 1):
-                _o, _r, term, trunc, info = env.step(actions[n - 1])
-                history.append(np.asarray(info["placed"], dtype=bool))
-                if term or trunc or (not full_length and history[-1].any()):
-                    break
-            out.append(track_episode(history, env_task, prompt_task, seed, full_length))
-    finally:
-        env.close()
-    return out
-
-
-def _share(k: int, n: int) -> dict:
-    return {"k": int(k), "n": int(n), "rate": k / n if n else 0.0, "ci95": list(wilson(k, n))}
+    histories = replay_records(env_cfg, env_task, seeds, prompt_actions, record=_placed_record,
+                               reached=_any_placed, full_length=full_length)
+    return [track_episode(h, env_task, prompt_task, s, full_length) for s, h in zip(seeds, histories, strict=True)]
 
 
 def summarise(outcomes: list[EpisodeOutcome]) -> dict:
@@ -268,31 +210,13 @@ def summarise(outcomes: list[EpisodeOutcome]) -> dict:
     if full:
         completed = [o for o in full if o.completed_prompt_task]
         res["full_length"] = len(full)
-        res["completed_prompt_task"] = _share(len(completed), len(full))
-        res["still_done_at_end"] = _share(sum(bool(o.prompt_task_at_end) for o in completed), len(completed))
+        res["completed_prompt_task"] = share(len(completed), len(full))
+        res["still_done_at_end"] = share(sum(bool(o.prompt_task_at_end) for o in completed), len(completed))
         res["first_completed_step_median"] = (float(np.median([o.prompt_task_first_step for o in completed]))
                                               if completed else None)
     return res
 
 
-def independent_rollout_seeds(purpose: str, held_out: bool, k: int, n: int) -> list[int]:
-    """Seeds of ``n`` rollouts of the ``k``-th pair of a column for a row that must be independent of the paired
-    rows (:meth:`TaskFamily.rollout_seeds`: 1000 a pair from the start of the column's block, 0 trained, 50000
-    held-out): ``INDEPENDENT_OFFSET`` (20000) further into the same block of the same ``purpose`` range, 1000 a
-    pair. Disjoint from every paired row's seeds of either column with up to 1000 seeds a pair (20 pairs a
-    column), and never outside the range (``lerobot_histat.seeds.seeds`` refuses to spill)."""
-    if purpose not in ROLLOUT_RANGES:
-        raise ValueError(f"rollout seeds come from {ROLLOUT_RANGES}, not {purpose!r}")
-    if not 0 < n <= SEEDS_PER_PAIR or k < 0:
-        raise ValueError(f"{n} seeds for pair {k}: need 1-{SEEDS_PER_PAIR} seeds a pair and k >= 0")
-    block = 50_000 if held_out else 0
-    offset = block + INDEPENDENT_OFFSET + SEEDS_PER_PAIR * k
-    if offset + n > block + 50_000:
-        raise ValueError(f"pair {k} with {n} seeds leaves the column's block of the {purpose!r} range")
-    return range_seeds(purpose, n, offset)
-
-
 def other_pair(variant: TaskVariant, pool: list[TaskVariant], k: int) -> TaskVariant:
     """The k-th pair of ``pool`` other than ``variant`` (round-robin), for "prompt of another pair" rows."""
-    others = [v for v in pool if v != variant]
-    return others[k % len(others)]
+    return other_variant(variant, pool, k)

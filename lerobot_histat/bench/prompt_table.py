@@ -1,0 +1,180 @@
+"""What the in-context tables (``benchmarks/icl_table.py``, ``benchmarks/icl_stack_table.py``) share, whatever
+family they measure: the command line, loading the checkpoints and the prompt demonstrations, the resumable
+per-cell files, the fingerprints of the data a figure came from, and writing the result.
+
+A table is rows (a policy or a reference, e.g. the right prompt, BC, replay) by columns (trained / held-out
+variants); each cell's per-episode outcomes go to ``<work_dir>/<row>_<column>[_full_length].json`` as soon as
+they are measured, and a cell whose file exists is read back instead of rerun (delete it to measure again).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+from lerobot_histat.atomic_write import write_text_atomically
+from lerobot_histat.bench.machine import machine_info
+
+__all__ = ["add_table_arguments", "cell_path", "data_fingerprints", "fmt_share", "load_models",
+           "measure_cells", "prompt_actions_by_task", "read_or_measure_cell", "result_header", "split_list",
+           "write_result"]
+
+
+def add_table_arguments(p: argparse.ArgumentParser, *, rows: str, work_dir: str, out: str, prompt_help: str,
+                        full_length_help: str) -> argparse.ArgumentParser:
+    """The options every in-context table takes (each table gives its own defaults and help texts)."""
+    p.add_argument("--checkpoint", help="icrt_histat checkpoint (pretrained_model folder)")
+    p.add_argument("--bc_checkpoint", help="icrt_histat checkpoint trained with --policy.use_prompt=false")
+    p.add_argument("--oracle_checkpoint", help="checkpoint trained on data recorded with --env.task_in_state=true")
+    p.add_argument("--prompt_root", required=True, help=prompt_help)
+    p.add_argument("--prompt_repo_id", default="local/icl_prompts")
+    p.add_argument("--rows", default=rows)
+    p.add_argument("--columns", default="trained,held_out",
+                   help="which columns to measure now (two processes can share a --work_dir, one column each)")
+    p.add_argument("--episodes", type=int, default=50, help="episodes per cell (at least)")
+    p.add_argument("--seeds", choices=("test", "validation"), default="test")
+    p.add_argument("--batch_size", type=int, default=10)
+    p.add_argument("--full_length", action="store_true", help=full_length_help)
+    p.add_argument("--work_dir", default=work_dir)
+    p.add_argument("--out", default=out)
+    return p
+
+
+def split_list(text: str) -> list[str]:
+    """``"a, b,,c"`` -> ``["a", "b", "c"]`` (``--rows``, ``--columns``)."""
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
+def cell_path(work: Path, row: str, column: str, full_length: bool) -> Path:
+    """Where a cell's outcomes are kept (full-length cells apart, so neither resumes from the other)."""
+    return Path(work) / f"{row}_{column}{'_full_length' if full_length else ''}.json"
+
+
+def read_or_measure_cell(path: Path, outcome_type: type, measure: Callable[[], list],
+                         meta: dict | None = None) -> tuple[list, float | None]:
+    """``(outcomes, seconds)``: the cell file's outcomes (``outcome_type(**episode)``; seconds None: nothing
+    measured now) if ``path`` exists, else ``measure()``'s, written to ``path`` (atomically, so that a killed
+    run leaves no half file to resume from) with the seconds they took and ``meta`` (e.g. the seeds' range)."""
+    path = Path(path)
+    if path.exists():
+        return [outcome_type(**o) for o in json.loads(path.read_text())["episodes"]], None
+    t0 = time.perf_counter()
+    outcomes = measure()
+    seconds = time.perf_counter() - t0
+    write_text_atomically(path, json.dumps({"episodes": [dataclasses.asdict(o) for o in outcomes],
+                                            "seconds": seconds, **(meta or {})}, indent=0))
+    return outcomes, seconds
+
+
+def measure_cells(rows: Iterable[str], columns: Iterable[str], *, work: Path, full_length: bool,
+                  measure_now: Iterable[str], measure: Callable[[str, str], list], outcome_type: type,
+                  summarise: Callable[[list], dict], meta: dict | None = None,
+                  skip: Callable[[str, str], bool] = lambda row, column: False,
+                  report: Callable[[str, str, dict, list], str] | None = None) -> tuple[dict, dict]:
+    """``(cells, seconds)``: each ``(row, column)`` cell's ``summarise(outcomes)``, keyed ``<row>_<column>``,
+    and the seconds of the cells measured now. A cell is read back from its file when it has one; otherwise
+    it is measured (``measure(row, column)``) only if its column is in ``measure_now``, and left out if not.
+    ``skip``: cells that do not exist (e.g. the oracle on held-out variants); ``report``: a line to print per
+    cell."""
+    measure_now = set(measure_now)
+    cells, timing = {}, {}
+    for row in rows:
+        for col in columns:
+            if skip(row, col):
+                continue
+            path = cell_path(work, row, col, full_length)
+            if not path.exists() and col not in measure_now:
+                continue
+            outcomes, seconds = read_or_measure_cell(path, outcome_type, lambda r=row, c=col: measure(r, c), meta)
+            if seconds is not None:
+                timing[f"{row}_{col}"] = seconds
+            cells[f"{row}_{col}"] = s = summarise(outcomes)
+            if report is not None:
+                print(report(row, col, s, outcomes), flush=True)
+    return cells, timing
+
+
+def load_models(a, load: Callable, prompt_ds) -> dict:
+    """The table's policies, ``name -> (policy, preprocessor, postprocessor)`` (``load``: e.g.
+    ``lerobot_histat.bench.loading.load_for_eval``): ``icrt`` from ``--checkpoint``, prompted with every
+    demonstration of the prompt dataset ``prompt_ds`` (other layouts than any rollout's), one drawn at random
+    per env; ``bc`` and ``oracle`` from theirs. A checkpoint not given is left out."""
+    models: dict = {}
+    if a.checkpoint:
+        models["icrt"] = load(a.checkpoint)
+        models["icrt"][0].use_prompts(prompt_ds, episodes=list(range(prompt_ds.meta.total_episodes)))
+        models["icrt"][0].config.prompt_sampling = "random"
+    if a.bc_checkpoint:
+        models["bc"] = load(a.bc_checkpoint)
+    if a.oracle_checkpoint:
+        models["oracle"] = load(a.oracle_checkpoint)
+    return models
+
+
+def prompt_actions_by_task(repo_id: str, root: str, task_of: Callable[[str], str]) -> tuple[object, dict]:
+    """The prompt dataset and its episodes' actions per task id (for the replay row); ``task_of``: an
+    episode's task text -> its task id (the family's ``by_description(text).task``)."""
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset(repo_id, root=root)
+    eps = ds.meta.episodes.with_format("numpy")
+    actions = np.asarray(ds.hf_dataset.with_format("numpy")["action"], dtype=np.float32)
+    by_task: dict[str, list] = {}
+    for tasks, start, end in zip(eps["tasks"], eps["dataset_from_index"], eps["dataset_to_index"], strict=True):
+        by_task.setdefault(task_of(str(tasks[0])), []).append(actions[start:end])
+    return ds, by_task
+
+
+def data_fingerprints(a) -> dict:
+    """Fingerprints of the prompt dataset and of each checkpoint's training dataset (from its
+    ``train_config.json``), so that a later analysis knows which data a figure came from."""
+    from lerobot_histat.datasets.fingerprint import dataset_fingerprint
+
+    roots = {"prompts": a.prompt_root}
+    for name, ckpt in (("icrt", a.checkpoint), ("bc", a.bc_checkpoint), ("oracle", a.oracle_checkpoint)):
+        cfg = Path(ckpt or "") / "train_config.json"
+        if ckpt and cfg.is_file():
+            roots[f"{name}_training"] = (json.loads(cfg.read_text()).get("dataset") or {}).get("root")
+    out = {}
+    for name, root in roots.items():
+        try:
+            out[name] = {"root": root, **dataset_fingerprint(root)} if root else None
+        except FileNotFoundError as e:
+            out[name] = {"root": root, "error": str(e)}
+    return out
+
+
+def fmt_share(s: dict, key: str) -> str:
+    """``"k/n = r% (lo-hi%)"`` of the summary ``s``'s entry ``key`` (its own ``n``, else the cell's)."""
+    r = s[key]
+    n = r.get("n", s["n"])
+    return f"{r['k']}/{n} = {100 * r['rate']:.0f}% ({100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f}%)"
+
+
+def result_header(script: str, argv: list[str] | None, a, fingerprints: Callable = data_fingerprints) -> dict:
+    """The fields every table's JSON starts with: the command (relative to the repository), the machine (with
+    the git commit), the data fingerprints, the seeds' range, full length or not, and the checkpoints."""
+    return {
+        "command": f"python {script} " + " ".join(sys.argv[1:] if argv is None else argv),
+        "machine": machine_info(),  # with the git commit
+        "data": fingerprints(a),
+        "seeds": a.seeds, "full_length": a.full_length,
+        "checkpoints": {"icrt": a.checkpoint, "bc": a.bc_checkpoint, "oracle": a.oracle_checkpoint},
+        "prompt_root": a.prompt_root,
+    }
+
+
+def write_result(out: str | Path, result: dict, table: str) -> Path:
+    """``result`` as JSON to ``out`` and the markdown ``table`` to ``out`` with ``.md``; returns ``out``."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1))
+    out.with_suffix(".md").write_text(table + "\n")
+    print(f"\nwrote {out} and {out.with_suffix('.md')}")
+    return out
