@@ -41,11 +41,16 @@ def parse_args(argv):
 
 
 def group_names(policy) -> list[list[str]]:
-    """Per pointer group, its members' entity names (``red``, ...)."""
+    """Per pick (a pointer group, or each head of an entity pointer's group), its members' entity names
+    (``red``, ...)."""
     cfg = policy.config
     if cfg.entity_pointer:
+        if cfg.entity_pointer_per_step:
+            raise SystemExit("this checkpoint's entity pointer picks at every step (entity_pointer_per_step), from "
+                             "the rollout's decoder state: there is no per-prompt pick to read without a simulator")
         layout = EntityLayout.from_config(cfg.entity_layout)
-        return [[layout.entities[j].name for j in g] for g in alike_groups(layout)]
+        names = [[layout.entities[j].name for j in g] for g in alike_groups(layout)]
+        return [names[g] for g in policy.model.pick_group]
     if cfg.object_pointer_groups and cfg.object_pointer_source == "prompt":
         return [[m.split("_")[0] for m in g.replace(" ", ",").split(",") if m] for g in cfg.object_pointer_groups]
     raise SystemExit("this checkpoint's picks do not come from the prompt (no entity pointer, no declared pointer "

@@ -25,12 +25,12 @@ DEVICE=${DEMO_DEVICE:-cpu}
 RECORD_WORKERS=${DEMO_ICL_RECORD_WORKERS:-0}  # 0 = every core
 BASELINES=${DEMO_ICL_BASELINES:-0}
 # DEMO_ICL_FAMILY=stack_order: the stacking family (three cubes, a tower order; 4 orders trained, 2 held
-# out: lerobot_histat/envs/families/stack_order.json), on the general path; stages 1-3 only (its table is
-# not built yet).
+# out: lerobot_histat/envs/families/stack_order.json), on the general path; its table is per stage
+# (benchmarks/icl_stack_table.py).
 FAMILY=${DEMO_ICL_FAMILY:-cube_to_zone}
 case "$FAMILY" in
   cube_to_zone) FAMILY_CONST=CUBE_TO_ZONE; DEFAULT_POINTER=1; DEFAULT_TOKENS=step; DEFAULT_OUT=outputs/demo_icl ;;
-  stack_order) FAMILY_CONST=STACK_ORDER; DEFAULT_POINTER=0; DEFAULT_TOKENS=entities
+  stack_order) FAMILY_CONST=STACK_ORDER; DEFAULT_POINTER=entity; DEFAULT_TOKENS=entities
                DEFAULT_OUT=outputs/demo_icl_stack_order ;;
   *) echo "DEMO_ICL_FAMILY must be cube_to_zone or stack_order, got '$FAMILY'" >&2; exit 2 ;;
 esac
@@ -40,7 +40,8 @@ EXTRA_TRAIN_ARGS=${DEMO_ICL_TRAIN_ARGS:-}
 # per step). DEMO_ICL_POINTER=entity: the policy's general path with nothing declared and no task-text loss:
 # a set of tokens per step, one per object found from the feature names, each carrying what the prompt did
 # with it (--policy.prompt_memory), and a pointer over each kind of alike objects found from the names
-# (--policy.entity_pointer; docs/in_context.md, "The general path"). DEMO_ICL_POINTER=0
+# (--policy.entity_pointer; docs/in_context.md, "The general path"), with the family's own options (StackOrder:
+# a pick at every step, two per kind: the family's entity_pointer_args). DEMO_ICL_POINTER=0
 # DEMO_ICL_TOKENS=entities: the entity tokens alone. DEMO_ICL_POINTER=0 alone: ICRT's plain path.
 POINTER=${DEMO_ICL_POINTER:-$DEFAULT_POINTER}
 TOKENS=${DEMO_ICL_TOKENS:-$DEFAULT_TOKENS}
@@ -55,7 +56,8 @@ case "$POINTER" in
 esac
 if [ "$FAMILY" = stack_order ] && [ "$POINTER" = 1 ]; then
   echo "DEMO_ICL_POINTER=1 with DEMO_ICL_FAMILY=stack_order: the pointer picks one cube per group for the whole" \
-       "episode, and a tower order uses the cubes in turn; use DEMO_ICL_POINTER=0 (the default for this family)" >&2
+       "episode, and a tower order uses the cubes in turn; use DEMO_ICL_POINTER=entity (the default for this" \
+       "family: it picks at every step) or 0" >&2
   exit 2
 fi
 export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled
@@ -99,11 +101,18 @@ sh("FAMILY_AFTER_SUCCESS", F.after_success_steps)
 sh("FAMILY_PROMPT_STEPS", F.max_prompt_steps)
 sh_array("POINTER_ARGS", F.policy_args(use_prompt=True) if pointer else [])
 sh_array("BASELINE_POINTER_ARGS", F.policy_args(use_prompt=False) if pointer else [])
+sh_array("ENTITY_POINTER_ARGS", F.entity_pointer_args)
 PY
 )
 eval "$FAMILY_VARS"
 if [ "$POINTER" = entity ]; then  # the baselines read no prompt, so no memory of one: entity tokens alone
-  POINTER_ARGS=(--policy.prompt_memory=true --policy.entity_pointer=true); BASELINE_POINTER_ARGS=()
+  POINTER_ARGS=(--policy.prompt_memory=true --policy.entity_pointer=true "${ENTITY_POINTER_ARGS[@]}")
+  BASELINE_POINTER_ARGS=()
+  # The general path's measured recipe (docs/in_context.md, "The general path"): 2400 steps x 8 query steps
+  # (8 tokens per step on CubeToZone: 16 query steps cost 2.5 s an update here). Its training alone took
+  # 61 min on the 2-core CPU machine, so this path does not fit the demo's 45 minutes.
+  STEPS=${DEMO_ICL_STEPS:-2400}
+  POINTER_ARGS+=(--policy.n_query_steps="${DEMO_ICL_QUERY_STEPS:-8}")
 fi
 AFTER_SUCCESS=${DEMO_ICL_AFTER_SUCCESS_STEPS:-$FAMILY_AFTER_SUCCESS}
 PROMPT_STEPS=${DEMO_ICL_PROMPT_STEPS:-$FAMILY_PROMPT_STEPS}
@@ -164,19 +173,16 @@ $BIN/lerobot-eval --policy.path="$CKPT" --env.type=maniskill --env.task="$HELD_O
   --seed="$EVAL_SEED"
 done_stage "lerobot-eval"
 
-if [ "$FAMILY" != cube_to_zone ]; then
-  echo; echo "=== demo-icl ($FAMILY) finished in $((SECONDS - T0)) s; checkpoint $CKPT; lerobot-eval on a held-out" \
-             "order: $OUT/eval_held_out/eval_info.json (success = both stages; the per-stage table is not built yet) ==="
-  exit 0
-fi
 stage "4/4 the table ($EVAL_EPISODES episodes per cell, $SEEDS seeds)"
+TABLE=benchmarks/icl_table.py
+[ "$FAMILY" = stack_order ] && TABLE=benchmarks/icl_stack_table.py  # per stage of the tower
 TABLE_ARGS=(--checkpoint "$CKPT" --prompt_root "$OUT/data/prompts" --episodes "$EVAL_EPISODES" --seeds "$SEEDS"
             --work_dir "$OUT/table_$SEEDS" --out "$OUT/table_$SEEDS.json")
 if [ "$BASELINES" = 1 ]; then
   TABLE_ARGS+=(--bc_checkpoint "$OUT/train_bc/checkpoints/last/pretrained_model"
                --oracle_checkpoint "$OUT/train_oracle/checkpoints/last/pretrained_model")
 fi
-$PY benchmarks/icl_table.py "${TABLE_ARGS[@]}"
+$PY "$TABLE" "${TABLE_ARGS[@]}"
 done_stage table
 echo
 echo "=== demo-icl finished in $((SECONDS - T0)) s; checkpoint $CKPT; table $OUT/table_$SEEDS.md ==="

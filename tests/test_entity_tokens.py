@@ -216,14 +216,22 @@ def test_prompt_memory_needs_entity_tokens_and_prompts():
         ICRTHistatConfig(observation_tokens="entities", prompt_memory=True, use_prompt=False)
 
 
-@pytest.mark.parametrize("entity_pointer", [False, True])
-def test_policy_with_prompt_memory_trains_it_reads_it_at_inference_and_saves_it(ds, tmp_path, entity_pointer):
-    cfg = _cfg(prompt_memory=True, entity_pointer=entity_pointer)
+POINTERS = {"memory only": {}, "entity pointer": {"entity_pointer": True},
+            "per step, 2 heads": {"entity_pointer": True, "entity_pointer_per_step": True, "entity_pointer_heads": 2}}
+
+
+@pytest.mark.parametrize("pointer", list(POINTERS))
+def test_policy_with_prompt_memory_trains_it_reads_it_at_inference_and_saves_it(ds, tmp_path, pointer):
+    cfg = _cfg(prompt_memory=True, **POINTERS[pointer])
+    entity_pointer = cfg.entity_pointer
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=ds.meta)
     if entity_pointer:
         # the six synthetic entities are one kind: one group, found from the names, of all six
         assert policy.model.n_entity_groups == 1 and policy.model.slots_0.tolist() == list(range(6))
+        # one pick per head, each reading one member's feature (the fusion's input: decoder state + picks)
+        assert policy.model.pick_group == [0] * cfg.entity_pointer_heads
+        assert policy.model.pointer.fuse[0].in_features == cfg.d_model + cfg.entity_pointer_heads
         torch.nn.init.normal_(policy.model.pointer.fuse[-1].weight)  # (zero at init: the picks enter as they help)
     pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
     from lerobot.datasets.factory import resolve_delta_timestamps
@@ -234,7 +242,9 @@ def test_policy_with_prompt_memory_trains_it_reads_it_at_inference_and_saves_it(
     loss.backward()  # the action loss alone trains the memory: no label, no declaration
     assert policy.model.prompt_memory.frame[0].weight.grad.abs().sum() > 0
     if entity_pointer:  # the action loss alone trains the picks (straight through the argmax)
-        assert policy.model.pointer_score[0].weight.grad.abs().sum() > 0
+        for score in policy.model.pointer_score:
+            params = [score.key.weight, score.query.weight] if cfg.entity_pointer_per_step else [score.weight]
+            assert all(w.grad.abs().sum() > 0 for w in params)
     for p in (policy, pre, post):
         p.save_pretrained(tmp_path / "ckpt")
     loaded = ICRTHistatPolicy.from_pretrained(tmp_path / "ckpt")
@@ -277,3 +287,37 @@ def test_entity_pointer_needs_the_memory_and_no_declared_groups_and_reads_no_tas
         policy.reset()
         runs.append(torch.stack([policy.select_action(_obs(frames[t], pre, task=text)) for t in range(3)]))
     torch.testing.assert_close(runs[0], runs[1], atol=0, rtol=0)
+
+
+def test_a_per_step_entity_pointer_picks_from_the_decoder_state_and_the_memory(ds):
+    with pytest.raises(ValueError, match="entity_pointer_per_step=True.*entity_pointer=true"):
+        ICRTHistatConfig(observation_tokens="entities", prompt_memory=True, entity_pointer_per_step=True)
+    with pytest.raises(ValueError, match="entity_pointer_heads=2.*entity_pointer=true"):
+        ICRTHistatConfig(observation_tokens="entities", prompt_memory=True, entity_pointer_heads=2)
+    with pytest.raises(ValueError, match="entity_pointer_heads must be >= 1"):
+        ICRTHistatConfig(observation_tokens="entities", prompt_memory=True, entity_pointer=True,
+                         entity_pointer_heads=0)
+    torch.manual_seed(0)
+    policy = make_policy(_cfg(prompt_memory=True, entity_pointer=True, entity_pointer_per_step=True,
+                              entity_pointer_heads=2), ds_meta=ds.meta)
+    m = policy.model
+    assert m.pointer_logits(None, torch.zeros(1, 6, 16)) is None  # no per-prompt pick
+    memory = torch.randn(2, 6, 16)
+    h = torch.randn(2, 5, 16)  # 2 samples x 5 query steps
+    from lerobot_histat.policies.icrt_histat.rollout import PromptReadout
+
+    logits = m.step_pointer_logits(h, PromptReadout(None, memory))
+    assert len(logits) == 2 and all(lg.shape == (2, 5, 6) for lg in logits)
+    # the two heads score differently, and a pick follows the step: the argmax is not the same at every step
+    assert not torch.allclose(logits[0], logits[1])
+    picks = logits[0].argmax(-1)
+    assert (picks != picks[:, :1]).any()
+    # one step at a time (a rollout) gives the same logits as the whole window (training)
+    torch.testing.assert_close(m.step_pointer_logits(h[:, 3], PromptReadout(None, memory))[0], logits[0][:, 3])
+    # the member's memory moves its own score: swapping two members' memory swaps their scores
+    swapped = memory.clone()
+    swapped[:, [0, 1]] = memory[:, [1, 0]]
+    again = m.step_pointer_logits(h, PromptReadout(None, swapped))[0]
+    torch.testing.assert_close(again[..., [1, 0]], logits[0][..., [0, 1]])
+    with pytest.raises(ValueError, match="prompt's readout"):
+        m.step_pointer_logits(h, None)

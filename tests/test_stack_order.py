@@ -149,7 +149,8 @@ def _rename_env_state(ds, names: list[str]):
 @pytest.mark.slow  # not yet timed on an idle machine (it did not finish in 15 min beside a training job)
 def test_lerobot_eval_with_a_held_out_orders_prompt(tmp_path):
     """The real lerobot-eval CLI on a held-out order, prompted by a user's dataset of that order, with a tiny
-    untrained icrt_histat checkpoint on the general path (entity tokens found from StackOrder's names)."""
+    untrained icrt_histat checkpoint on the general path (entity tokens found from StackOrder's names, the prompt
+    memory and the family's entity pointer: a pick per step, two per kind)."""
     import json
     import subprocess
 
@@ -171,7 +172,10 @@ def test_lerobot_eval_with_a_held_out_orders_prompt(tmp_path):
                                                    episodes_per_task=1, episode_len=10, seed=1, **dims), names)
     cfg = ICRTHistatConfig(device="cpu", n_query_steps=3, chunk_size=2, n_action_steps=1, max_prompt_steps=4,
                            d_model=16, n_layers=1, n_heads=2, state_hidden_dim=16, action_proj_hidden_dim=16,
-                           head_hidden_dim=16, observation_tokens="entities")
+                           head_hidden_dim=16, observation_tokens="entities", prompt_memory=True,
+                           entity_pointer=True, entity_pointer_per_step=True, entity_pointer_heads=2)
+    assert STACK_ORDER.entity_pointer_args == ["--policy.entity_pointer_per_step=true",
+                                               "--policy.entity_pointer_heads=2"]
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=train.meta)
     assert [e[0] for e in policy.config.entity_layout["entities"]] == ["red", "green", "blue"]

@@ -28,7 +28,7 @@ from lerobot_histat.policies.vision_trunks import encode_distinct_frames, featur
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["Entity", "EntityLayout", "EntityTokenEncoder", "FeatureNamesMismatchError", "PromptMemory", "alike_groups",
+__all__ = ["Entity", "EntityLayout", "EntityTokenEncoder", "FeatureNamesMismatchError", "PromptMemory", "StepPointerScore", "alike_groups",
            "check_feature_names", "find_entities", "ENTITY_RULES"]
 
 #: how :func:`find_entities` split a vector: entities from names, fixed-size chunks, or the whole vector
@@ -276,3 +276,25 @@ class PromptMemory(nn.Module):
                        place[:, :, None, None].expand(-1, -1, K - 1, 1)], dim=-1)
         f = self.frame(x).masked_fill(~valid[:, :, None, None], float("-inf")).amax(1)
         return self.out(torch.nan_to_num(f, neginf=0.0))  # a prompt with no valid frame summarises to out(0)
+
+
+class StepPointerScore(nn.Module):
+    """Scores a kind's members at every step: additive attention (Bahdanau et al. 2015) between the decoder's
+    state at the step and each member's prompt memory.
+
+    The entity pointer's default picks once per prompt (a member's memory alone), right when the task names
+    one object for the whole episode. A task that uses the objects in turn (StackOrder: move one cube, then
+    another) needs the pick to follow the episode's progress, which the decoder state carries; the member's
+    memory carries what the prompt did with it, and when."""
+
+    def __init__(self, d_model: int):
+        super().__init__()
+        self.key = nn.Linear(d_model, d_model)
+        self.query = nn.Linear(d_model, d_model)
+        self.score = nn.Linear(d_model, 1)
+
+    def forward(self, members: Tensor, h: Tensor) -> Tensor:
+        """Members' memory ``(B, M, D)`` and decoder states ``h (B, ..., D)`` -> logits ``(B, ..., M)``."""
+        B, M, D = members.shape
+        k = self.key(members).reshape(B, *[1] * (h.ndim - 2), M, D)
+        return self.score(torch.tanh(k + self.query(h)[..., None, :])).squeeze(-1)

@@ -137,7 +137,10 @@ class PromptMemberScorer(nn.Module):
 
 
 def broadcast_logits(logits: Tensor, h: Tensor) -> Tensor:
-    """Per-sample logits ``(B, members)`` over the leading dimensions of ``h (B, ..., D)``."""
+    """Per-sample logits ``(B, members)`` over the leading dimensions of ``h (B, ..., D)``; logits already per
+    step ``(B, ..., members)`` (an entity pointer that picks at every step) as they are."""
+    if logits.ndim == h.ndim:
+        return logits
     return logits.reshape(logits.shape[0], *[1] * (h.ndim - 2), -1).expand(*h.shape[:-1], -1)
 
 
@@ -170,7 +173,8 @@ class ObjectPointer(nn.Module):
 
     def group_logits(self, h: Tensor, prompt_logits: list[Tensor] | None = None) -> list[Tensor]:
         """Per group, the pointer's logits over its members ``(..., members)``: from the decoder states ``h``, or
-        (source ``"prompt"``) the prompt's :meth:`prompt_logits` ``(B, members)`` for every step of ``h``."""
+        (source ``"prompt"``, ``"external"``) the given ones, per prompt ``(B, members)`` for every step of ``h``
+        or per step."""
         if self.source == "decoder":
             return [head(h) for head in self.logits]
         if prompt_logits is None:

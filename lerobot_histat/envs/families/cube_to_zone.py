@@ -109,6 +109,12 @@ class TaskFamily:
         return [",".join(f"{c}_cube" for c in self.cubes), ",".join(f"{z}_zone" for z in self.zones)]
 
     @property
+    def entity_pointer_args(self) -> list[str]:
+        """``icrt_histat`` options for the general path's entity pointer on this family: none (one pick per kind
+        per prompt: a task names one cube and one zone for the whole episode)."""
+        return []
+
+    @property
     def record_args(self) -> list[str]:
         """``lerobot-histat-record`` options the family's demonstrations are recorded with."""
         return [f"--after_success_steps={self.after_success_steps}"] if self.after_success_steps else []

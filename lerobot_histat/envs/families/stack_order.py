@@ -159,6 +159,13 @@ class StackOrderFamily:
         return [",".join(f"{c}_cube" for c in self.cubes)]
 
     @property
+    def entity_pointer_args(self) -> list[str]:
+        """``icrt_histat`` options for the general path's entity pointer on this family: a tower uses the cubes
+        in turn, so the pick is made again at every step, and two picks (the cube to move, the cube to set it
+        on)."""
+        return ["--policy.entity_pointer_per_step=true", "--policy.entity_pointer_heads=2"]
+
+    @property
     def record_args(self) -> list[str]:
         """``lerobot-histat-record`` options the family's demonstrations are recorded with."""
         return [f"--after_success_steps={self.after_success_steps}"] if self.after_success_steps else []

@@ -93,6 +93,11 @@ class ICRTHistatConfig(PreTrainedConfig):
             memory scores highest (``policies/object_pointer.py``'s pointer, straight-through argmax). Nothing is
             declared and no task text is read: the groups come from the names, the scores from the prompt, and
             only the action loss trains them. Attention blends; a grasp needs one cube's offset exactly.
+        entity_pointer_per_step: the entity pointer picks again at every query step, from the decoder's state
+            and each member's prompt memory (``StepPointerScore``), instead of once per prompt: for tasks that
+            use alike objects in turn (StackOrder). Off: one pick per prompt (CubeToZone's measured recipe).
+        entity_pointer_heads: picks per kind of alike entities, each with its own scores (2: the cube to move
+            and the cube to set it on).
         entity_layout, feature_names: filled from the dataset when the policy is built (the entities found and
             the input features' names) and saved with the checkpoint; a prompt dataset whose names or their
             order differ is refused.
@@ -218,6 +223,8 @@ class ICRTHistatConfig(PreTrainedConfig):
     entity_chunk_size: int = 8
     prompt_memory: bool = False
     entity_pointer: bool = False
+    entity_pointer_per_step: bool = False
+    entity_pointer_heads: int = 1
     entity_layout: dict | None = None
     feature_names: dict | None = None
 
@@ -256,7 +263,8 @@ class ICRTHistatConfig(PreTrainedConfig):
         if not 0.0 <= self.ema_decay < 1.0:
             _invalid(f"--policy.ema_decay must be in [0, 1), got {self.ema_decay}")
         for name in ("n_query_steps", "chunk_size", "n_action_steps", "max_prompt_steps", "max_seq_len",
-                     "queries_per_prompt", "prompt_library_episodes_per_task", "entity_chunk_size"):
+                     "queries_per_prompt", "prompt_library_episodes_per_task", "entity_chunk_size",
+                     "entity_pointer_heads"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 _invalid(f"--policy.{name} must be >= 1, got {getattr(self, name)}")
         if self.n_action_steps > self.chunk_size:
@@ -288,6 +296,11 @@ class ICRTHistatConfig(PreTrainedConfig):
         if self.entity_pointer and not self.prompt_memory:
             _invalid("--policy.entity_pointer=true picks from the prompt's memory per entity: add "
                      "--policy.prompt_memory=true (with --policy.observation_tokens=entities)")
+        changed = [f"--policy.{n}={getattr(self, n)}" for n, default in
+                   (("entity_pointer_per_step", False), ("entity_pointer_heads", 1)) if getattr(self, n) != default]
+        if changed and not self.entity_pointer:
+            _invalid(f"{', '.join(changed)} configure the entity pointer: add --policy.entity_pointer=true "
+                     "(with --policy.prompt_memory=true and --policy.observation_tokens=entities), or drop them")
         if self.entity_pointer and self.object_pointer_groups:
             _invalid("--policy.entity_pointer=true finds its groups from the feature names; drop "
                      "--policy.object_pointer_groups (the declared pointer), or the entity pointer")

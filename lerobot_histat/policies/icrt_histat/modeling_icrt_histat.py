@@ -52,7 +52,7 @@ from lerobot_histat.policies.config_utils import check_config_class, check_datas
 from lerobot_histat.policies.model_card import build_model_card
 from lerobot_histat.policies.object_pointer import EXTERNAL_SOURCE, ObjectPointer, resolve_groups, task_labels
 from lerobot_histat.policies.entity_tokens import (
-    EntityLayout, EntityTokenEncoder, PromptMemory, alike_groups, find_entities,
+    EntityLayout, EntityTokenEncoder, PromptMemory, StepPointerScore, alike_groups, find_entities,
 )
 from lerobot_histat.policies.observation_checks import check_observation
 from lerobot_histat.policies.observation_encoder import ObservationEncoder, mlp
@@ -166,11 +166,15 @@ class ICRT(nn.Module):
                                  "from: drop --policy.entity_pointer")
             kept = config.env_state_index  # the layout indexes the kept features (--policy.env_state_kept)
             features = [[[kept[i] if kept else i for i in layout.entities[j].index] for j in g] for g in groups]
-            self.pointer = ObjectPointer(config.d_model, features, EXTERNAL_SOURCE)
+            # each pick (``entity_pointer_heads`` per kind) reads one member's features, its own scores
+            self.pick_group = [g for g in range(len(groups)) for _ in range(config.entity_pointer_heads)]
+            self.pointer = ObjectPointer(config.d_model, [features[g] for g in self.pick_group], EXTERNAL_SOURCE)
             self.n_entity_groups = len(groups)
             for g, slots in enumerate(groups):
                 self.register_buffer(f"slots_{g}", torch.tensor(slots, dtype=torch.long), persistent=False)
-            self.pointer_score = nn.ModuleList(nn.Linear(config.d_model, 1) for _ in groups)
+            self.pointer_score = nn.ModuleList(
+                StepPointerScore(config.d_model) if config.entity_pointer_per_step else nn.Linear(config.d_model, 1)
+                for _ in self.pick_group)
         self.head = mlp(config.d_model, config.head_hidden_dim, config.chunk_size * self.action_dim)
 
     # -- tokens --------------------------------------------------------------------------------------
@@ -251,24 +255,40 @@ class ICRT(nn.Module):
     def pointer_logits(self, prompt: dict[str, Tensor] | None, memory: Tensor | None = None) -> list[Tensor] | None:
         """The object pointer's per-group logits ``(G, members)`` from normalised prompts (``prompt_tokens``'
         input), for a pointer that picks from the prompt; None otherwise. The entity pointer scores each
-        member from its :class:`PromptMemory` ``memory (G, slots, D)``."""
+        member from its :class:`PromptMemory` ``memory (G, slots, D)``; one that picks at every step
+        (``entity_pointer_per_step``) has no per-prompt logits: :meth:`step_pointer_logits`."""
         if self.n_entity_groups:
+            if self.config.entity_pointer_per_step:
+                return None
             return [score(memory[:, getattr(self, f"slots_{g}")]).squeeze(-1)
-                    for g, score in enumerate(self.pointer_score)]
+                    for g, score in zip(self.pick_group, self.pointer_score, strict=True)]
         if self.pointer is None or prompt is None:
             return None
         return self.pointer.prompt_logits(prompt, self.pointer_context_keys)
 
-    def chunks(self, h: Tensor, obs: dict[str, Tensor] | None = None,
-               pointer_logits: list[Tensor] | None = None) -> Tensor:
+    def step_pointer_logits(self, h: Tensor, readout: PromptReadout | None) -> list[Tensor] | None:
+        """The object pointer's per-pick logits at decoder states ``h (B, ..., D)``: the prompt's
+        (``readout.pointer_logits``), or, for an entity pointer that picks at every step, each member's score
+        from ``h`` and its prompt memory ``(B, ..., members)``."""
+        if not (self.n_entity_groups and self.config.entity_pointer_per_step):
+            return None if readout is None else readout.pointer_logits
+        if readout is None or readout.memory is None:
+            raise ValueError("the entity pointer picks from the prompt's memory: pass the prompt's readout "
+                             "(ICRT.prompt_tokens) to ICRT.chunks")
+        return [score(readout.memory[:, getattr(self, f"slots_{g}")], h)
+                for g, score in zip(self.pick_group, self.pointer_score, strict=True)]
+
+    def chunks(self, h: Tensor, obs: dict[str, Tensor] | None = None, readout: PromptReadout | None = None
+               ) -> Tensor:
         """Decoder states ``(..., D)`` at observation tokens -> action chunks ``(..., chunk_size, A)``; ``obs``:
         the (normalised) observations of those tokens, same leading shape, which the object pointer reads;
-        ``pointer_logits``: per sample, the :meth:`pointer_logits` of its prompt (a prompt-sourced pointer)."""
+        ``readout``: per sample, what its prompt gives besides its tokens (:meth:`prompt_tokens`), which a
+        prompt-sourced pointer picks from."""
         if self.pointer is not None:
             if obs is None or OBS_ENV_STATE not in obs:
                 raise ValueError("the object pointer reads observation.environment_state of each query step; "
                                  "pass the step's observations to ICRT.chunks")
-            h = self.pointer(h, obs[OBS_ENV_STATE], pointer_logits)
+            h = self.pointer(h, obs[OBS_ENV_STATE], self.step_pointer_logits(h, readout))
         return self.head(h).unflatten(-1, (self.config.chunk_size, self.action_dim))
 
 
@@ -455,9 +475,8 @@ class ICRTHistatPolicy(PreTrainedPolicy):
             h = m(query, query_valid, p_x, p_valid, batch[PROMPT_INDEX])
         else:
             h = m(query, query_valid)
-        p_logits = readout.pointer_logits
         h_obs = h[:, m.obs_tokens - 1:: m.tokens_per_step]  # at each step's last observation token (B, N, D)
-        pred = m.chunks(h_obs, batch, p_logits)  # (B, N, C, A)
+        pred = m.chunks(h_obs, batch, readout)  # (B, N, C, A)
 
         # Targets: query step i -> actions i .. i+C-1 (after the L-1 history actions).
         tgt = actions[:, L - 1 :].unfold(1, C, 1).transpose(-1, -2)  # (B, N, C, A)
@@ -474,7 +493,7 @@ class ICRTHistatPolicy(PreTrainedPolicy):
                                  "which LeRobotDataset provides); or set --policy.object_pointer_label_weight=0")
             tasks = [batch["task"]] if isinstance(batch["task"], str) else list(batch["task"])
             labels = task_labels(cfg.object_pointer_groups, tasks).to(device)
-            ce, acc = m.pointer.label_loss(h_obs, labels, q_valid, p_logits)
+            ce, acc = m.pointer.label_loss(h_obs, labels, q_valid, readout.pointer_logits)
             tok_loss = tok_loss + cfg.object_pointer_label_weight * ce  # tokenizer + pointer: every auxiliary loss
             info.update(pointer_ce=float(ce.detach()), pointer_acc=acc)
         info["prompt_steps"] = tok_outs[1][1] / len(prompt["is_pad"]) if cfg.use_prompt else 0.0

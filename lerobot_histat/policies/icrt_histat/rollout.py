@@ -114,7 +114,7 @@ class ICRTRollout:
             raise ValueError(f"batch size changed from {self.context.batch_size} to {B} mid-rollout; call reset()")
         self._pending_obs.append(obs)
         if self._steps % self.config.n_action_steps == 0:  # a new chunk every n_action_steps steps
-            chunk = model.chunks(self._flush(model)[:, -1], obs, self._readout.pointer_logits)
+            chunk = model.chunks(self._flush(model)[:, -1], obs, self._readout)
             if self._ensembler is not None:
                 self._ensembler.add(chunk)
             else:
@@ -161,5 +161,4 @@ def predict_chunk(model, config, obs: dict[str, Tensor], batch: dict[str, Any], 
     else:
         query = o_tok[:, -1]
     valid = torch.ones(query.shape[:2], dtype=torch.bool, device=query.device)
-    return model.chunks(model(query, valid, p_x, p_valid)[:, -1], {k: v[:, -1] for k, v in obs.items()},
-                        readout.pointer_logits)
+    return model.chunks(model(query, valid, p_x, p_valid)[:, -1], {k: v[:, -1] for k, v in obs.items()}, readout)
