@@ -146,7 +146,8 @@ def _rename_env_state(ds, names: list[str]):
     return LeRobotDataset(ds.repo_id, root=ds.root)
 
 
-@pytest.mark.slow  # not yet timed on an idle machine (it did not finish in 15 min beside a training job)
+# In the default suite (issue 43 asks for it): 59 s of CPU (7 min of wall time beside a 2-worker recording
+# at normal priority, the test at nice 10), about one CPU minute on an idle machine.
 def test_lerobot_eval_with_a_held_out_orders_prompt(tmp_path):
     """The real lerobot-eval CLI on a held-out order, prompted by a user's dataset of that order, with a tiny
     untrained icrt_histat checkpoint on the general path (entity tokens found from StackOrder's names, the prompt
