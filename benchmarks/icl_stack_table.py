@@ -148,20 +148,12 @@ def markdown(cells: dict, a) -> str:
         return (f"; both stages at some step {s['completed_both']['k']}/{s['n']}, "
                 f"still both at the end {fmt_share(s, 'still_done_at_end')}")
 
-    lines = ["| row | trained orders | held-out orders |", "|---|---|---|"]
-    for row, label in ROWS.items():
-        vals = []
-        for col in COLUMNS:
-            s = cells.get(f"{row}_{col}")
-            if s is None:
-                vals.append("not run")
-            elif row in INDEPENDENT_ROWS:
-                vals.append(f"follows the prompt: {stages(s)}; does the env's order: stage 1 "
-                            f"{fmt_share(s, 'env_stage_1')}{stays(s)}")
-            else:
-                vals.append(stages(s) + stays(s))
-        lines.append(f"| {label} | {vals[0]} | {vals[1]} |")
-    return "\n".join(lines)
+    def cell(row: str, s: dict) -> str:
+        if row in INDEPENDENT_ROWS:
+            return f"follows the prompt: {stages(s)}; does the env's order: stage 1 {fmt_share(s, 'env_stage_1')}{stays(s)}"
+        return stages(s) + stays(s)
+
+    return prompt_table.markdown_table(cells, ROWS, COLUMNS, ("trained orders", "held-out orders"), cell)
 
 
 def report_line(row: str, col: str, s: dict, outcomes: list) -> str:

@@ -127,20 +127,13 @@ def markdown(cells: dict, a) -> str:
         return (f"; placed the prompt's pair at some step {s['completed_prompt_task']['k']}/{s['n']}, "
                 f"still placed at the end {fmt_share(s, 'still_done_at_end')}")
 
-    lines = ["| row | trained pairs | held-out pairs |", "|---|---|---|"]
-    for row, label in ROWS.items():
-        vals = []
-        for col in COLUMNS:
-            s = cells.get(f"{row}_{col}")
-            if s is None:
-                vals.append("not run")
-            elif row.startswith("other_prompt"):
-                vals.append(f"follows the prompt {fmt_share(s, 'followed_prompt')}; does the env's task "
-                            f"{fmt_share(s, 'did_env_task')}{stays(s)}")
-            else:
-                vals.append(fmt_share(s, "did_env_task") + stays(s))
-        lines.append(f"| {label} | {vals[0]} | {vals[1]} |")
-    return "\n".join(lines)
+    def cell(row: str, s: dict) -> str:
+        if row.startswith("other_prompt"):
+            return (f"follows the prompt {fmt_share(s, 'followed_prompt')}; does the env's task "
+                    f"{fmt_share(s, 'did_env_task')}{stays(s)}")
+        return fmt_share(s, "did_env_task") + stays(s)
+
+    return prompt_table.markdown_table(cells, ROWS, COLUMNS, ("trained pairs", "held-out pairs"), cell)
 
 
 def data_fingerprints(a) -> dict:

@@ -157,6 +157,17 @@ def fmt_share(s: dict, key: str) -> str:
     return f"{r['k']}/{n} = {100 * r['rate']:.0f}% ({100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f}%)"
 
 
+def markdown_table(cells: dict, rows: dict[str, str], columns: Iterable[str], headers: tuple[str, str],
+                   cell: Callable[[str, dict], str]) -> str:
+    """The markdown table of a prompt table: a line per row (``rows``: name -> label), a column per
+    ``columns``, ``cell(row, summary)`` for each measured cell (``cells["<row>_<column>"]``), "not run" else."""
+    lines = [f"| row | {' | '.join(headers)} |", "|---" * (1 + len(headers)) + "|"]
+    for row, label in rows.items():
+        vals = [cell(row, cells[f"{row}_{col}"]) if f"{row}_{col}" in cells else "not run" for col in columns]
+        lines.append(f"| {label} | {' | '.join(vals)} |")
+    return "\n".join(lines)
+
+
 def result_header(script: str, argv: list[str] | None, a, fingerprints: Callable = data_fingerprints) -> dict:
     """The fields every table's JSON starts with: the command (relative to the repository), the machine (with
     the git commit), the data fingerprints, the seeds' range, full length or not, and the checkpoints."""
