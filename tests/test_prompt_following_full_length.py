@@ -53,9 +53,10 @@ def test_track_episode_records_first_step_and_whether_it_stays_done():
     # placed at step 2, then undone (picked up again) and never placed again
     o = track_episode(_seq(NONE, (PROMPT,), NONE, NONE), ENV, PROMPT)
     assert o.prompt_task_first_step == 2 and o.prompt_task_at_end is False and o.placed_at_end == []
+    assert o.prompt_task_per_step == "0100"  # when it was undone
     # undone, then placed again: still done at the end, first step unchanged
     o = track_episode(_seq((PROMPT,), NONE, (PROMPT,)), ENV, PROMPT)
-    assert o.prompt_task_first_step == 1 and o.prompt_task_at_end
+    assert o.prompt_task_first_step == 1 and o.prompt_task_at_end and o.prompt_task_per_step == "101"
     # never placed
     o = track_episode(_seq(NONE, NONE), ENV, PROMPT)
     assert o.placed is None and o.steps == 2 and o.completed_prompt_task is False and not o.prompt_task_at_end

@@ -72,6 +72,8 @@ class EpisodeOutcome:
     prompt_task_at_end: bool | None = None
     #: every pair placed at the last step (task ids)
     placed_at_end: list[str] | None = None
+    #: whether that pair was placed, one digit a step (``"00011110"``): when a policy undid its work
+    prompt_task_per_step: str | None = None
 
     @property
     def did_env_task(self) -> bool:
@@ -118,7 +120,7 @@ def track_episode(placed_seq, env_task: str, prompt_task: str | None, seed: int 
     judged pair (the prompt's, else the env's) was placed at any step, the first such step, and at the last.
     Without ``full_length`` the sequence is read up to the first placement only, as those loops stop there."""
     ci, zi = _pair_index(prompt_task if prompt_task is not None else env_task)
-    first, steps, first_step, at_end, at_end_pairs, n = None, 0, None, None, None, 0
+    first, steps, first_step, at_end, at_end_pairs, n, trace = None, 0, None, None, None, 0, []
     for n, placed in enumerate(placed_seq, start=1):
         placed = np.asarray(placed, dtype=bool)
         if first is None:
@@ -127,13 +129,15 @@ def track_episode(placed_seq, env_task: str, prompt_task: str | None, seed: int 
                 break
         if full_length:
             at_end = bool(placed[ci, zi])
+            trace.append("1" if at_end else "0")
             if at_end and first_step is None:
                 first_step = n
             at_end_pairs = _placed_pairs(placed)
     if not full_length:
         return EpisodeOutcome(seed, env_task, prompt_task, first, steps)
     return EpisodeOutcome(seed, env_task, prompt_task, first, steps, full_length=True, steps_run=n,
-                          prompt_task_first_step=first_step, prompt_task_at_end=at_end, placed_at_end=at_end_pairs)
+                          prompt_task_first_step=first_step, prompt_task_at_end=at_end, placed_at_end=at_end_pairs,
+                          prompt_task_per_step="".join(trace))
 
 
 def _first_placed(placed: np.ndarray) -> str | None:
