@@ -6,11 +6,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
-import torch
+from _fake_rollout import FakeEnvConfig, ZeroPolicy
 
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
 from lerobot_histat.metrics.prompt_following import (
@@ -116,72 +115,13 @@ def test_outcomes_round_trip_through_the_tables_json_old_files_included():
 
 # -- the rollout loop, with a fake env (no simulator) -------------------------------------------------------
 
-class _FakeEnv:
-    """Plays a fixed ``info["placed"]`` sequence; truncates at the step limit like the package's envs."""
-
-    def __init__(self, script: dict[int, list[np.ndarray]], limit: int, task_description: str):
-        self.script, self.limit, self.task_description = script, limit, task_description
-        self.steps_taken = 0
-
-    def _obs(self):
-        return {"agent_pos": np.zeros(3, np.float32), "environment_state": np.zeros(4, np.float32)}
-
-    def reset(self, seed=None):
-        self.seq, self.t = self.script[seed], 0
-        return self._obs(), {}
-
-    def step(self, action):
-        self.steps_taken += 1
-        placed = self.seq[min(self.t, len(self.seq) - 1)]
-        self.t += 1
-        return self._obs(), 0.0, False, self.t >= self.limit, {"placed": placed, "is_success": False}
-
-    def close(self):
-        pass
-
-
-@dataclass
-class _FakeEnvConfig:
-    task: str
-    script: dict = field(default_factory=dict)
-    episode_length: int = 6
-    terminate_on_success: bool = True
-    features: dict = field(default_factory=dict)
-    features_map: dict = field(default_factory=dict)
-    made: list = field(default_factory=list)
-
-    def make_single_env(self, render_mode=None):
-        assert not self.terminate_on_success, "the loops must build envs that run past success"
-        env = _FakeEnv(self.script, self.episode_length, CUBE_TO_ZONE.variants[self.task].description)
-        self.made.append(env)
-        return env
-
-    def get_env_processors(self):
-        identity = lambda x: x  # noqa: E731
-        return identity, identity
-
-
-class _ZeroPolicy(torch.nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.config = type("Cfg", (), {"prompt_task": None, "use_prompt": True, "seed": 1000})()
-        self.seeds_at_reset: list[int] = []
-        self.tasks_seen: set = set()
-
-    def reset(self):
-        self.seeds_at_reset.append(self.config.seed)
-
-    def select_action(self, batch):
-        self.tasks_seen.update(batch["task"])
-        return torch.zeros(len(batch["task"]), 7)
-
-
 def _run(full_length: bool, prompt_seed=None):
     script = {10: _seq(NONE, (PROMPT,), (PROMPT,), NONE, NONE, NONE),       # done at 2, undone at 4
               11: _seq(NONE, NONE, NONE, (PROMPT,), (PROMPT,), (PROMPT,)),  # done at 4, stays
               12: _seq(*[NONE] * 6)}                                        # never
-    cfg = _FakeEnvConfig(task=ENV, script=script)
-    policy, identity = _ZeroPolicy(), (lambda x: x)
+    cfg = FakeEnvConfig(task=ENV, describe=lambda t: CUBE_TO_ZONE.variants[t].description,
+                        info_of=lambda placed: {"placed": placed}, script=script, episode_length=6)
+    policy, identity = ZeroPolicy(), (lambda x: x)
     out = run_prompted_episodes(policy, identity, identity, cfg, ENV, [10, 11, 12], PROMPT, batch_size=2,
                                 full_length=full_length, prompt_seed=prompt_seed)
     return out, policy, cfg

@@ -6,11 +6,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
-import torch
+from _fake_rollout import FakeEnvConfig, ZeroPolicy
 
 from lerobot_histat.bench.prompt_table import cell_path, measure_cells, read_or_measure_cell
 from lerobot_histat.envs.families.stack_order import STACK_ORDER
@@ -170,65 +169,9 @@ def test_measure_cells_resumes_skips_and_measures_only_the_columns_asked(tmp_pat
 
 # -- the rollout loop and the replay, with a fake env (no simulator) -------------------------------------------
 
-class _FakeEnv:
-    """Plays a fixed ``info["on"]`` sequence per seed; truncates at the step limit like the package's envs."""
-
-    def __init__(self, script: dict[int, list[np.ndarray]], limit: int, task_description: str):
-        self.script, self.limit, self.task_description = script, limit, task_description
-        self.steps_taken = 0
-
-    def _obs(self):
-        return {"agent_pos": np.zeros(3, np.float32), "environment_state": np.zeros(4, np.float32)}
-
-    def reset(self, seed=None):
-        self.seq, self.t = self.script[seed], 0
-        return self._obs(), {}
-
-    def step(self, action):
-        self.steps_taken += 1
-        on = self.seq[min(self.t, len(self.seq) - 1)]
-        self.t += 1
-        return self._obs(), 0.0, False, self.t >= self.limit, {"on": on[None], "is_success": False}
-
-    def close(self):
-        pass
-
-
-@dataclass
-class _FakeEnvConfig:
-    task: str
-    script: dict = field(default_factory=dict)
-    episode_length: int = 5
-    terminate_on_success: bool = True
-    features: dict = field(default_factory=dict)
-    features_map: dict = field(default_factory=dict)
-    made: list = field(default_factory=list)
-
-    def make_single_env(self, render_mode=None):
-        assert not self.terminate_on_success, "the loops must build envs that run past success"
-        env = _FakeEnv(self.script, self.episode_length, STACK_ORDER.variants[self.task].description)
-        self.made.append(env)
-        return env
-
-    def get_env_processors(self):
-        identity = lambda x: x  # noqa: E731
-        return identity, identity
-
-
-class _ZeroPolicy(torch.nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.config = type("Cfg", (), {"prompt_task": None, "use_prompt": True, "seed": 1000})()
-        self.prompt_tasks_seen: set = set()
-        self.tasks_seen: set = set()
-
-    def reset(self):
-        pass
-
-    def select_action(self, batch):
-        self.prompt_tasks_seen.add(self.config.prompt_task)
-        self.tasks_seen.update(batch["task"])
-        return torch.zeros(len(batch["task"]), 7)
+def _env_config(task: str) -> FakeEnvConfig:
+    return FakeEnvConfig(task=task, describe=lambda t: STACK_ORDER.variants[t].description,
+                         info_of=lambda on: {"on": on[None]}, script=SCRIPT)
 
 
 SCRIPT = {10: _seq(G_ON_R, RGB_TOWER, NONE, NONE, NONE),        # the prompt's order done at 2, then lost
@@ -237,8 +180,8 @@ SCRIPT = {10: _seq(G_ON_R, RGB_TOWER, NONE, NONE, NONE),        # the prompt's o
 
 
 def _run(full_length: bool):
-    cfg = _FakeEnvConfig(task=BRG, script=SCRIPT)
-    policy, identity = _ZeroPolicy(), (lambda x: x)
+    cfg = _env_config(BRG)
+    policy, identity = ZeroPolicy(), (lambda x: x)
     out = run_stage_episodes(policy, identity, identity, cfg, BRG, [10, 11, 12], RGB, batch_size=2,
                              full_length=full_length)
     return out, policy, cfg
@@ -261,7 +204,7 @@ def test_rollouts_stop_at_the_judged_orders_two_stages_unless_full_length():
 
 
 def test_replay_stops_each_episode_at_the_prompts_two_stages():
-    cfg = _FakeEnvConfig(task=RGB, script=SCRIPT)
+    cfg = _env_config(RGB)
     actions = [np.zeros((4, 7), np.float32)]  # a 4-step demonstration
     out = replay_stage_prompts(cfg, RGB, [10, 11], actions, RGB)
     assert [(o.steps_run, o.max_stages) for o in out] == [(2, 2), (4, 2)] and cfg.made[0].steps_taken == 6
