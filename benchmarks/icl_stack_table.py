@@ -42,11 +42,10 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from pathlib import Path
 
 from lerobot_histat.bench import prompt_table
 from lerobot_histat.bench.loading import load_for_eval as load
-from lerobot_histat.bench.prompt_table import cell_path, fmt_share, split_list
+from lerobot_histat.bench.prompt_table import fmt_share
 from lerobot_histat.envs.families.stack_order import STACK_ORDER
 from lerobot_histat.metrics.rollouts import independent_rollout_seeds, other_variant
 from lerobot_histat.metrics.stage_following import (
@@ -129,13 +128,6 @@ def prompt_demos(a) -> tuple[object, dict]:
                                                lambda text: STACK_ORDER.by_description(text).task)
 
 
-def missing_prompts(rows: list[str], columns: list[str], prompt_actions: dict) -> list[str]:
-    """Orders of the columns measured now that a row needs a prompt demonstration of and the dataset lacks."""
-    if not any(r in ROWS_WITH_PROMPTS for r in rows):
-        return []
-    return [v.task for c in columns for v in COLUMNS[c] if v.task not in prompt_actions]
-
-
 def markdown(cells: dict, a) -> str:
     def stages(s: dict) -> str:
         return f"stage 1 {fmt_share(s, 'stage_1')}, stage 2 {fmt_share(s, 'stage_2')}"
@@ -164,49 +156,14 @@ def report_line(row: str, col: str, s: dict, outcomes: list) -> str:
     return line
 
 
-def skip(row: str, column: str) -> bool:
-    """Cells that do not exist: the oracle never saw a held-out order's one-hots."""
-    return row == "oracle" and column == "held_out"
-
-
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    a = parse_args(argv)
-    work = Path(a.work_dir)
-    rows = split_list(a.rows)
-    unknown = [r for r in rows if r not in ROWS]
-    if unknown:
-        raise SystemExit(f"unknown rows {unknown}; choose from {list(ROWS)}")
-    need = {**{r: "checkpoint" for r in PROMPTED_ROWS}, "bc": "bc_checkpoint", "oracle": "oracle_checkpoint"}
-    rows = [r for r in rows if r not in need or getattr(a, need[r])]
-    measure_now = split_list(a.columns)
-    unknown = [c for c in measure_now if c not in COLUMNS]
-    if unknown:
-        raise SystemExit(f"unknown columns {unknown}; choose from {list(COLUMNS)}")
-    prompt_ds, prompt_actions = prompt_demos(a)
-    # only the cells to measure now need prompts (a cell with a file is read back)
-    to_measure = [c for c in measure_now
-                  if any(not skip(r, c) and not cell_path(work, r, c, a.full_length).exists() for r in rows)]
-    missing = missing_prompts(rows, to_measure, prompt_actions)
-    if missing:
-        raise SystemExit(f"the prompt dataset {a.prompt_root} has no demonstration of {missing}")
-    work.mkdir(parents=True, exist_ok=True)
-    models = prompt_table.load_models(a, load, prompt_ds)
-    cells, timing = prompt_table.measure_cells(
-        rows, COLUMNS, work=work, full_length=a.full_length, measure_now=measure_now,
-        measure=lambda row, col: measure_cell(row, col, a, models, prompt_actions), outcome_type=StageOutcome,
-        summarise=summarise_stages, meta={"full_length": a.full_length, "seeds": a.seeds},
-        skip=skip,
-        report=report_line)
-    table = markdown(cells, a)
-    print("\n" + table)
-    result = {
-        **prompt_table.result_header("benchmarks/icl_stack_table.py", argv, a),
-        "split": {"train": STACK_ORDER.train_orders, "held_out": STACK_ORDER.held_out_orders},
-        "cells": cells, "seconds_measured_now": timing, "markdown": table,
-    }
-    prompt_table.write_result(a.out, result, table)
-    return 0
+    return prompt_table.run_table(
+        parse_args(argv), argv, script="benchmarks/icl_stack_table.py", rows=ROWS, columns=COLUMNS,
+        prompted_rows=PROMPTED_ROWS, prompt_demos=lambda a: prompt_demos(a),
+        measure=lambda *cell: measure_cell(*cell), load=load, outcome_type=StageOutcome,
+        summarise=summarise_stages, markdown=markdown, report=report_line,
+        split={"train": STACK_ORDER.train_orders, "held_out": STACK_ORDER.held_out_orders})
 
 
 if __name__ == "__main__":

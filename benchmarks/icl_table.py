@@ -35,12 +35,10 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from pathlib import Path
 
 from lerobot_histat.bench import prompt_table
 from lerobot_histat.bench.loading import load_for_eval as load
-from lerobot_histat.bench.prompt_table import cell_path  # noqa: F401  (the table's cell files; tests read it here)
-from lerobot_histat.bench.prompt_table import fmt_share, split_list
+from lerobot_histat.bench.prompt_table import fmt_share
 from lerobot_histat.envs.families.cube_to_zone import CUBE_TO_ZONE
 from lerobot_histat.metrics.prompt_following import (
     EpisodeOutcome,
@@ -136,12 +134,6 @@ def markdown(cells: dict, a) -> str:
     return prompt_table.markdown_table(cells, ROWS, COLUMNS, ("trained pairs", "held-out pairs"), cell)
 
 
-def data_fingerprints(a) -> dict:
-    """Fingerprints of the prompt dataset and of each checkpoint's training dataset
-    (``lerobot_histat.bench.prompt_table.data_fingerprints``)."""
-    return prompt_table.data_fingerprints(a)
-
-
 def report_line(row: str, col: str, s: dict, outcomes: list) -> str:
     line = (f"{ROWS[row]:<45} {col:<9} {s['did_env_task']['k']}/{len(outcomes)} did the env's task, "
             f"{s['followed_prompt']['k']} followed the prompt")
@@ -153,33 +145,12 @@ def report_line(row: str, col: str, s: dict, outcomes: list) -> str:
 
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    a = parse_args(argv)
-    work = Path(a.work_dir)
-    work.mkdir(parents=True, exist_ok=True)
-    rows = split_list(a.rows)
-    unknown = [r for r in rows if r not in ROWS]
-    if unknown:
-        raise SystemExit(f"unknown rows {unknown}; choose from {list(ROWS)}")
-    need = {**{r: "checkpoint" for r in PROMPTED_ROWS}, "bc": "bc_checkpoint", "oracle": "oracle_checkpoint"}
-    rows = [r for r in rows if r not in need or getattr(a, need[r])]
-    prompt_ds, prompt_actions = prompt_demos(a)
-    # every prompt demonstration of every pair (other layouts than any rollout's), one drawn per env
-    models = prompt_table.load_models(a, load, prompt_ds)
-    cells, timing = prompt_table.measure_cells(
-        rows, COLUMNS, work=work, full_length=a.full_length, measure_now=split_list(a.columns),
-        measure=lambda row, col: measure_cell(row, col, a, models, prompt_actions), outcome_type=EpisodeOutcome,
-        summarise=summarise, meta={"full_length": a.full_length, "seeds": a.seeds},
-        skip=lambda row, col: row == "oracle" and col == "held_out",  # the oracle never saw a held-out pair's id
-        report=report_line)
-    table = markdown(cells, a)
-    print("\n" + table)
-    result = {
-        **prompt_table.result_header("benchmarks/icl_table.py", argv, a, data_fingerprints),
-        "split": {"train": CUBE_TO_ZONE.train_pairs, "held_out": CUBE_TO_ZONE.held_out_pairs},
-        "cells": cells, "seconds_measured_now": timing, "markdown": table,
-    }
-    prompt_table.write_result(a.out, result, table)
-    return 0
+    return prompt_table.run_table(
+        parse_args(argv), argv, script="benchmarks/icl_table.py", rows=ROWS, columns=COLUMNS,
+        prompted_rows=PROMPTED_ROWS, prompt_demos=lambda a: prompt_demos(a),
+        measure=lambda *cell: measure_cell(*cell), load=load, outcome_type=EpisodeOutcome,
+        summarise=summarise, markdown=markdown, report=report_line,
+        split={"train": CUBE_TO_ZONE.train_pairs, "held_out": CUBE_TO_ZONE.held_out_pairs})
 
 
 if __name__ == "__main__":

@@ -177,7 +177,8 @@ def test_independent_seeds_refuse_what_would_leave_their_block_or_range():
 
 
 def test_the_table_gives_the_independent_row_its_own_seeds_and_keeps_full_length_cells_apart(tmp_path):
-    from benchmarks.icl_table import INDEPENDENT_ROWS, ROWS, cell_path, markdown, parse_args, seeds_for
+    from benchmarks.icl_table import INDEPENDENT_ROWS, ROWS, markdown, parse_args, seeds_for
+    from lerobot_histat.bench.prompt_table import cell_path
 
     a = parse_args(["--prompt_root", "x", "--seeds", "validation", "--full_length"])
     assert a.full_length and not parse_args(["--prompt_root", "x"]).full_length
@@ -193,6 +194,34 @@ def test_the_table_gives_the_independent_row_its_own_seeds_and_keeps_full_length
     s = summarise([track_episode(_seq((PROMPT,), NONE), ENV, PROMPT), track_episode(_seq((PROMPT,)), ENV, PROMPT)])
     md = markdown({"other_prompt_independent_trained": s, "right_prompt_trained": s}, a)
     assert "still placed at the end 1/2 = 50%" in md and "follows the prompt 2/2" in md
+
+
+def test_the_table_writes_its_result_from_resumed_cells_and_refuses_missing_prompts(tmp_path, monkeypatch):
+    import benchmarks.icl_table as table
+    from lerobot_histat.bench.prompt_table import cell_path, read_or_measure_cell
+
+    work, out = tmp_path / "work", tmp_path / "res" / "table.json"
+    outs = [track_episode(_seq(NONE, (PROMPT,)), PROMPT, PROMPT, seed=1), track_episode(_seq(NONE), PROMPT, PROMPT)]
+    read_or_measure_cell(cell_path(work, "replay", "held_out", False), EpisodeOutcome, lambda: outs)
+    monkeypatch.setattr(table, "prompt_demos", lambda a: (None, {}))  # no prompt dataset
+
+    def must_not_run(*args):
+        raise AssertionError("a cell with a file must not be measured again")
+
+    monkeypatch.setattr(table, "measure_cell", must_not_run)
+    argv = ["--prompt_root", str(tmp_path / "none"), "--rows", "replay,bc", "--columns", "held_out",
+            "--work_dir", str(work), "--out", str(out)]
+    assert table.main(argv) == 0
+    res = json.loads(out.read_text())
+    assert res["command"] == "python benchmarks/icl_table.py " + " ".join(argv)
+    assert set(res["cells"]) == {"replay_held_out"}  # bc: no --bc_checkpoint, left out
+    assert res["cells"]["replay_held_out"]["did_env_task"]["k"] == 1
+    assert res["split"]["held_out"] == [list(p) for p in CUBE_TO_ZONE.held_out_pairs]
+    assert "1/2 = 50%" in res["markdown"] and out.with_suffix(".md").read_text().strip() == res["markdown"]
+    with pytest.raises(SystemExit, match="no demonstration of"):  # a cell to measure lacks its prompts
+        table.main([*argv[:5], "trained", *argv[6:]])
+    with pytest.raises(SystemExit, match="unknown rows"):
+        table.main([*argv[:2], "--rows", "nope"])
 
 
 def test_outcome_fields_are_all_json_serialisable():

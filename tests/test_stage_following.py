@@ -218,13 +218,14 @@ def test_the_stack_table_gives_the_other_prompt_row_its_own_seeds_and_an_unconfo
     from benchmarks.icl_stack_table import (
         COLUMNS,
         INDEPENDENT_ROWS,
+        PROMPTED_ROWS,
         ROWS,
         env_variant,
         markdown,
-        missing_prompts,
         parse_args,
         seeds_for,
     )
+    from lerobot_histat.bench.prompt_table import missing_prompts
 
     a = parse_args(["--prompt_root", "x", "--seeds", "validation", "--episodes", "9"])
     assert set(ROWS) == {"right_prompt", "other_prompt_independent", "bc", "oracle", "replay"}
@@ -245,8 +246,10 @@ def test_the_stack_table_gives_the_other_prompt_row_its_own_seeds_and_an_unconfo
             prompt_pairs = {(v.middle, v.bottom), (v.top, v.middle)}
             assert (env_v.middle, env_v.bottom) not in prompt_pairs
     assert not paired & indep and INDEPENDENT_ROWS == ("other_prompt_independent",)
-    assert missing_prompts(["replay"], ["held_out"], {RGB: []}) == [v.task for v in STACK_ORDER.held_out]
-    assert missing_prompts(["bc"], ["held_out"], {}) == []
+    with_prompts = (*PROMPTED_ROWS, "replay")
+    assert missing_prompts(["replay"], ["held_out"], COLUMNS, with_prompts, {RGB: []}) == [
+        v.task for v in STACK_ORDER.held_out]
+    assert missing_prompts(["bc"], ["held_out"], COLUMNS, with_prompts, {}) == []
 
     s = summarise_stages([track_stages(_seq(G_ON_R, RGB_TOWER), BRG, RGB),
                           track_stages(_seq(R_ON_B, RGB_TOWER, NONE), BRG, RGB)])

@@ -14,15 +14,15 @@ import dataclasses
 import json
 import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 from lerobot_histat.atomic_write import write_text_atomically
 from lerobot_histat.bench.machine import machine_info
 
 __all__ = ["add_table_arguments", "cell_path", "data_fingerprints", "fmt_share", "load_models",
-           "measure_cells", "prompt_actions_by_task", "read_or_measure_cell", "result_header", "split_list",
-           "write_result"]
+           "measure_cells", "missing_prompts", "oracle_on_held_out", "prompt_actions_by_task",
+           "read_or_measure_cell", "result_header", "run_table", "split_list", "write_result"]
 
 
 def add_table_arguments(p: argparse.ArgumentParser, *, rows: str, work_dir: str, out: str, prompt_help: str,
@@ -189,3 +189,65 @@ def write_result(out: str | Path, result: dict, table: str) -> Path:
     out.with_suffix(".md").write_text(table + "\n")
     print(f"\nwrote {out} and {out.with_suffix('.md')}")
     return out
+
+
+def missing_prompts(rows: Iterable[str], columns: Iterable[str], column_variants: dict, rows_with_prompts:
+                    Iterable[str], prompt_actions: dict) -> list[str]:
+    """Variants of the columns measured now that a row needs a prompt demonstration of (``rows_with_prompts``:
+    the prompted rows and the replay) and the prompt dataset lacks."""
+    if not set(rows) & set(rows_with_prompts):
+        return []
+    return [v.task for c in columns for v in column_variants[c] if v.task not in prompt_actions]
+
+
+def oracle_on_held_out(row: str, column: str) -> bool:
+    """The cells no table has: the oracle is trained with the trained variants' ids only, so it has none for
+    a held-out variant."""
+    return row == "oracle" and column == "held_out"
+
+
+def run_table(a, argv: list[str] | None, *, script: str, rows: dict[str, str], columns: dict,
+              prompted_rows: Sequence[str], prompt_demos: Callable, measure: Callable, load: Callable,
+              outcome_type: type, summarise: Callable[[list], dict], markdown: Callable[[dict, object], str],
+              report: Callable[[str, str, dict, list], str], split: dict,
+              skip: Callable[[str, str], bool] | None = None) -> int:
+    """A prompt table's whole run, the same for every family: check ``--rows`` and ``--columns``, drop the
+    rows whose checkpoint was not given, refuse before anything runs if a cell to measure needs a prompt the
+    dataset lacks, measure (or read back) every cell, print the markdown and write the result.
+
+    ``rows``: name -> label; ``columns``: name -> the family's variants; ``prompt_demos(a)``: the prompt
+    dataset and its actions per task; ``measure(row, column, a, models, prompt_actions)``: a cell's outcomes;
+    ``split``: the family's train / held-out variants, kept in the result; ``skip``: cells that do not exist
+    (default ``oracle_on_held_out``)."""
+    skip = skip or oracle_on_held_out
+    work = Path(a.work_dir)
+    wanted = split_list(a.rows)
+    unknown = [r for r in wanted if r not in rows]
+    if unknown:
+        raise SystemExit(f"unknown rows {unknown}; choose from {list(rows)}")
+    need = {**{r: "checkpoint" for r in prompted_rows}, "bc": "bc_checkpoint", "oracle": "oracle_checkpoint"}
+    wanted = [r for r in wanted if r not in need or getattr(a, need[r])]
+    measure_now = split_list(a.columns)
+    unknown = [c for c in measure_now if c not in columns]
+    if unknown:
+        raise SystemExit(f"unknown columns {unknown}; choose from {list(columns)}")
+    prompt_ds, prompt_actions = prompt_demos(a)
+    # only the cells to measure now need prompts (a cell with a file is read back)
+    to_measure = [c for c in measure_now
+                  if any(not skip(r, c) and not cell_path(work, r, c, a.full_length).exists() for r in wanted)]
+    missing = missing_prompts(wanted, to_measure, columns, (*prompted_rows, "replay"), prompt_actions)
+    if missing:
+        raise SystemExit(f"the prompt dataset {a.prompt_root} has no demonstration of {missing}; record them "
+                         f"(lerobot-histat-record --extra_tasks=...) or leave those columns out (--columns)")
+    work.mkdir(parents=True, exist_ok=True)
+    models = load_models(a, load, prompt_ds)
+    cells, timing = measure_cells(
+        wanted, columns, work=work, full_length=a.full_length, measure_now=measure_now,
+        measure=lambda row, col: measure(row, col, a, models, prompt_actions), outcome_type=outcome_type,
+        summarise=summarise, meta={"full_length": a.full_length, "seeds": a.seeds}, skip=skip, report=report)
+    table = markdown(cells, a)
+    print("\n" + table)
+    result = {**result_header(script, argv, a), "split": split, "cells": cells, "seconds_measured_now": timing,
+              "markdown": table}
+    write_result(a.out, result, table)
+    return 0
