@@ -68,8 +68,6 @@ ROWS = {
 INDEPENDENT_ROWS = ("other_prompt_independent",)
 #: rows of the prompted checkpoint
 PROMPTED_ROWS = ("right_prompt", "other_prompt_independent")
-#: rows that read the prompt dataset's demonstrations of a column's orders
-ROWS_WITH_PROMPTS = (*PROMPTED_ROWS, "replay")
 
 
 def parse_args(argv):

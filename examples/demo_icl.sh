@@ -137,6 +137,7 @@ train() {  # train <out dir> <data root> <repo_id> [extra args]
     echo "checkpoint exists in $dir; skipping training (DEMO_RETRAIN=1 trains again)"; return
   fi
   rm -rf "$dir"
+  TRAINED_NOW=1  # new weights: the table's cells of the old ones are measured again (step 4)
   # shellcheck disable=SC2086
   $BIN/lerobot-train --policy.type=icrt_histat --policy.tokenizer.type=histat \
     --dataset.repo_id="$repo" --dataset.root="$data" --policy.device="$DEVICE" --policy.push_to_hub=false \
@@ -176,6 +177,9 @@ done_stage "lerobot-eval"
 stage "4/4 the table ($EVAL_EPISODES episodes per cell, $SEEDS seeds)"
 TABLE=benchmarks/icl_table.py
 [ "$FAMILY" = stack_order ] && TABLE=benchmarks/icl_stack_table.py  # per stage of the tower
+# cells measured with weights trained before this run are kept only if nothing was trained now (the table
+# refuses a cell file measured with other weights)
+[ -n "${TRAINED_NOW:-}" ] && rm -rf "$OUT/table_$SEEDS"
 TABLE_ARGS=(--checkpoint "$CKPT" --prompt_root "$OUT/data/prompts" --episodes "$EVAL_EPISODES" --seeds "$SEEDS"
             --work_dir "$OUT/table_$SEEDS" --out "$OUT/table_$SEEDS.json")
 if [ "$BASELINES" = 1 ]; then

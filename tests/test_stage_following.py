@@ -145,6 +145,38 @@ def test_a_cells_outcomes_are_written_once_and_read_back_instead_of_rerun(tmp_pa
     assert back == outs and seconds is None
 
 
+def test_a_cell_measured_with_another_checkpoint_or_seeds_is_refused_not_passed_off(tmp_path):
+    from lerobot_histat.bench.prompt_table import cell_meta, checkpoint_id
+
+    step = tmp_path / "checkpoints" / "002400" / "pretrained_model"
+    step.mkdir(parents=True)
+    (tmp_path / "checkpoints" / "last").symlink_to("002400")
+    last = tmp_path / "checkpoints" / "last" / "pretrained_model"
+    assert checkpoint_id(str(last)) == {"path": str(step.resolve()), "model_sha256_16": None}
+    assert checkpoint_id(None) is None
+    (step / "model.safetensors").write_bytes(b"weights")
+    first = checkpoint_id(str(last))["model_sha256_16"]
+    (step / "model.safetensors").write_bytes(b"retrained")  # the same folder, new weights: told apart
+    assert first and checkpoint_id(str(last))["model_sha256_16"] not in (None, first)
+    path = cell_path(tmp_path, "right_prompt", "trained", False)
+    outs = [track_stages(_seq(RGB_TOWER), RGB, RGB, seed=1)]
+    meta = {"seeds": "test", "episodes_per_cell": 50, "checkpoint": checkpoint_id(str(last))}
+    read_or_measure_cell(path, StageOutcome, lambda: outs, meta)
+    assert read_or_measure_cell(path, StageOutcome, lambda: [], meta)[0] == outs  # the same run: read back
+    for change in ({"checkpoint": checkpoint_id(str(tmp_path))}, {"seeds": "validation"}, {"episodes_per_cell": 100}):
+        with pytest.raises(SystemExit, match="delete it to measure the cell again") as e:
+            read_or_measure_cell(path, StageOutcome, lambda: [], {**meta, **change})
+        assert str(path) in str(e.value)
+    # an old file without a key is read back (files from before the key was kept)
+    assert read_or_measure_cell(path, StageOutcome, lambda: [], {"batch": 3})[0] == outs
+    # each row is keyed to its own checkpoint
+    from benchmarks.icl_stack_table import PROMPTED_ROWS, parse_args
+    a = parse_args(["--prompt_root", "x", "--checkpoint", str(last), "--bc_checkpoint", "b"])
+    assert cell_meta(a, "right_prompt", PROMPTED_ROWS)["checkpoint"]["path"] == str(step.resolve())
+    assert cell_meta(a, "bc", PROMPTED_ROWS)["checkpoint"] == checkpoint_id("b")
+    assert cell_meta(a, "replay", PROMPTED_ROWS)["checkpoint"] is None
+
+
 def test_measure_cells_resumes_skips_and_measures_only_the_columns_asked(tmp_path):
     measured = []
 

@@ -1,10 +1,15 @@
 #!/usr/bin/env bash
-# After training: per-stage table on validation seeds (a look), then on test seeds (right prompt, another
+# After training: per-stage table on validation seeds (a look at the checkpoint; it gates nothing, the
+# configuration was fixed before training), then on test seeds (right prompt, another
 # order's prompt on its own seeds), then full length (stays done). Resumable per cell.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled
-while ! grep -q TRAIN_DONE outputs/icl_stack_general/train.log 2>/dev/null; do sleep 15; done
+L=outputs/icl_stack_general/train.log
+while ! grep -q TRAIN_DONE $L 2>/dev/null; do
+  if grep -q TRAIN_FAILED $L 2>/dev/null; then echo "training failed (see $L); nothing to evaluate"; exit 1; fi
+  sleep 15
+done
 CKPT=outputs/icl_stack_general/train/checkpoints/last/pretrained_model
 P=outputs/icl_stack_general/data/prompts
 T=(.venv/bin/python benchmarks/icl_stack_table.py --checkpoint $CKPT --prompt_root $P --prompt_repo_id local/stack_prompts)

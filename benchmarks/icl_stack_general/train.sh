@@ -4,6 +4,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled
+trap 'echo "TRAIN_FAILED $(date +%T)"' ERR  # eval.sh stops waiting
 while ! grep -q RECORD_DONE outputs/icl_stack_general/record.log; do sleep 15; done
 echo "train start $(date +%T)"
 OUT=outputs/icl_stack_general/train

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import sys
 import time
@@ -20,8 +21,8 @@ from pathlib import Path
 from lerobot_histat.atomic_write import write_text_atomically
 from lerobot_histat.bench.machine import machine_info
 
-__all__ = ["add_table_arguments", "cell_path", "data_fingerprints", "fmt_share", "load_models",
-           "measure_cells", "missing_prompts", "oracle_on_held_out", "prompt_actions_by_task",
+__all__ = ["add_table_arguments", "cell_meta", "cell_path", "checkpoint_id", "data_fingerprints", "fmt_share",
+           "load_models", "measure_cells", "missing_prompts", "oracle_on_held_out", "prompt_actions_by_task",
            "read_or_measure_cell", "result_header", "run_table", "split_list", "write_result"]
 
 
@@ -59,10 +60,20 @@ def read_or_measure_cell(path: Path, outcome_type: type, measure: Callable[[], l
                          meta: dict | None = None) -> tuple[list, float | None]:
     """``(outcomes, seconds)``: the cell file's outcomes (``outcome_type(**episode)``; seconds None: nothing
     measured now) if ``path`` exists, else ``measure()``'s, written to ``path`` (atomically, so that a killed
-    run leaves no half file to resume from) with the seconds they took and ``meta`` (e.g. the seeds' range)."""
+    run leaves no half file to resume from) with the seconds they took and ``meta`` (e.g. the seeds' range,
+    the checkpoint). A file whose stored ``meta`` differs from this run's in a key both have (another
+    checkpoint, seeds' range or episode count) is refused, so that a reused ``--work_dir`` never passes old
+    numbers off as this run's."""
     path = Path(path)
     if path.exists():
-        return [outcome_type(**o) for o in json.loads(path.read_text())["episodes"]], None
+        stored = json.loads(path.read_text())
+        clash = {k: (stored[k], v) for k, v in (meta or {}).items() if k in stored and stored[k] != v}
+        if clash:
+            then = ", ".join(f"{k}={old!r}" for k, (old, _) in clash.items())
+            now = ", ".join(f"{k}={new!r}" for k, (_, new) in clash.items())
+            raise SystemExit(f"{path} was measured with {then}, not this run's {now}; delete it to measure the "
+                             f"cell again, or give another --work_dir")
+        return [outcome_type(**o) for o in stored["episodes"]], None
     t0 = time.perf_counter()
     outcomes = measure()
     seconds = time.perf_counter() - t0
@@ -71,16 +82,32 @@ def read_or_measure_cell(path: Path, outcome_type: type, measure: Callable[[], l
     return outcomes, seconds
 
 
+def checkpoint_id(path: str | None) -> dict | None:
+    """Which weights a cell was measured with: the checkpoint folder it really is (``last`` resolved to its
+    step; relative to the working directory when below it) and a hash of its ``model.safetensors``, so that
+    retraining into the same folder is told apart too."""
+    if not path:
+        return None
+    real = Path(path).resolve()
+    weights = real / "model.safetensors"
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:16] if weights.is_file() else None
+    try:
+        shown = str(real.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        shown = str(real)
+    return {"path": shown, "model_sha256_16": digest}
+
+
 def measure_cells(rows: Iterable[str], columns: Iterable[str], *, work: Path, full_length: bool,
                   measure_now: Iterable[str], measure: Callable[[str, str], list], outcome_type: type,
-                  summarise: Callable[[list], dict], meta: dict | None = None,
+                  summarise: Callable[[list], dict], meta: dict | Callable[[str], dict] | None = None,
                   skip: Callable[[str, str], bool] = lambda row, column: False,
                   report: Callable[[str, str, dict, list], str] | None = None) -> tuple[dict, dict]:
     """``(cells, seconds)``: each ``(row, column)`` cell's ``summarise(outcomes)``, keyed ``<row>_<column>``,
     and the seconds of the cells measured now. A cell is read back from its file when it has one; otherwise
     it is measured (``measure(row, column)``) only if its column is in ``measure_now``, and left out if not.
     ``skip``: cells that do not exist (e.g. the oracle on held-out variants); ``report``: a line to print per
-    cell."""
+    cell; ``meta``: kept in each cell's file and checked on read-back (a dict, or ``meta(row)``)."""
     measure_now = set(measure_now)
     cells, timing = {}, {}
     for row in rows:
@@ -90,7 +117,8 @@ def measure_cells(rows: Iterable[str], columns: Iterable[str], *, work: Path, fu
             path = cell_path(work, row, col, full_length)
             if not path.exists() and col not in measure_now:
                 continue
-            outcomes, seconds = read_or_measure_cell(path, outcome_type, lambda r=row, c=col: measure(r, c), meta)
+            outcomes, seconds = read_or_measure_cell(path, outcome_type, lambda r=row, c=col: measure(r, c),
+                                                     meta(row) if callable(meta) else meta)
             if seconds is not None:
                 timing[f"{row}_{col}"] = seconds
             cells[f"{row}_{col}"] = s = summarise(outcomes)
@@ -200,6 +228,15 @@ def missing_prompts(rows: Iterable[str], columns: Iterable[str], column_variants
     return [v.task for c in columns for v in column_variants[c] if v.task not in prompt_actions]
 
 
+def cell_meta(a, row: str, prompted_rows: Sequence[str]) -> dict:
+    """What a cell's outcomes depend on besides its row and column, kept in its file and checked when it is
+    read back: full length or not, the seeds' range, the episode count and the row's checkpoint."""
+    own = {"bc": a.bc_checkpoint, "oracle": a.oracle_checkpoint}
+    ckpt = a.checkpoint if row in prompted_rows else own.get(row)
+    return {"full_length": a.full_length, "seeds": a.seeds, "episodes_per_cell": a.episodes,
+            "checkpoint": checkpoint_id(ckpt)}
+
+
 def oracle_on_held_out(row: str, column: str) -> bool:
     """The cells no table has: the oracle is trained with the trained variants' ids only, so it has none for
     a held-out variant."""
@@ -244,7 +281,7 @@ def run_table(a, argv: list[str] | None, *, script: str, rows: dict[str, str], c
     cells, timing = measure_cells(
         wanted, columns, work=work, full_length=a.full_length, measure_now=measure_now,
         measure=lambda row, col: measure(row, col, a, models, prompt_actions), outcome_type=outcome_type,
-        summarise=summarise, meta={"full_length": a.full_length, "seeds": a.seeds}, skip=skip, report=report)
+        summarise=summarise, meta=lambda row: cell_meta(a, row, prompted_rows), skip=skip, report=report)
     table = markdown(cells, a)
     print("\n" + table)
     result = {**result_header(script, argv, a), "split": split, "cells": cells, "seconds_measured_now": timing,
