@@ -134,9 +134,13 @@ def markdown(cells: dict, a) -> str:
         if "still_done_at_end" not in s:
             return ""
         if not s["still_done_at_end"]["n"]:
-            return f"; both stages at some step 0/{s['n']} (none to stay done)"
-        return (f"; both stages at some step {s['completed_both']['k']}/{s['n']}, "
-                f"still both at the end {fmt_share(s, 'still_done_at_end')}")
+            line = f"; both stages at some step 0/{s['n']} (none to stay done)"
+        else:
+            line = (f"; both stages at some step {s['completed_both']['k']}/{s['n']}, "
+                    f"still both at the end {fmt_share(s, 'still_done_at_end')}")
+        if "stage_1_standing_at_end" in s:  # a summary from before it was kept lacks it
+            line += f"; stage 1 still standing at the end {fmt_share(s, 'stage_1_standing_at_end')}"
+        return line
 
     def cell(row: str, s: dict) -> str:
         if row in INDEPENDENT_ROWS:

@@ -119,6 +119,11 @@ def test_summary_counts_intervals_and_the_share_still_done():
     still = s["still_done_at_end"]
     assert (still["k"], still["n"], still["rate"]) == (1, 2, 0.5)
     assert still["ci95"] == pytest.approx(list(wilson_interval(1, 2)))
+    # of the episodes that built a stage, the ones where it still stands at the end (a lost top keeps stage 1)
+    assert (s["stage_1_standing_at_end"]["k"], s["stage_1_standing_at_end"]["n"]) == (3, 3)
+    assert (s["stage_2_standing_at_end"]["k"], s["stage_2_standing_at_end"]["n"]) == (1, 2)
+    knocked = summarise_stages([track_stages(_seq(G_ON_R, NONE), BRG, RGB), *outs[:1]])
+    assert (knocked["stage_1_standing_at_end"]["k"], knocked["stage_1_standing_at_end"]["n"]) == (1, 2)
     # none completed: an uninformative interval, not an error; stopped episodes add no stays-done keys
     s0 = summarise_stages([track_stages(_seq(NONE), RGB, RGB)])
     assert s0["still_done_at_end"] == {"k": 0, "n": 0, "rate": 0.0, "ci95": [0.0, 1.0]}
@@ -288,6 +293,7 @@ def test_the_stack_table_gives_the_other_prompt_row_its_own_seeds_and_an_unconfo
     md = markdown({"other_prompt_independent_trained": s, "replay_held_out": s}, a)
     assert "follows the prompt: stage 1 2/2 = 100%" in md and "does the env's order: stage 1 1/2 = 50%" in md
     assert "still both at the end 1/2 = 50%" in md and "not run" in md
+    assert "stage 1 still standing at the end 1/2 = 50%" in md
 
 
 def test_the_stack_table_writes_its_result_from_resumed_cells(tmp_path, monkeypatch):

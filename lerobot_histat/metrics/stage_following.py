@@ -172,7 +172,9 @@ def summarise_stages(outcomes: list[StageOutcome]) -> dict:
     prompt's else the env's, reached the stage at some step), ``env_stage_1``, ``env_stage_2`` (the env's
     order), and the median first step of each judged stage. When episodes ran to full length also:
     ``completed_both`` (of those episodes, the ones with both judged stages at some step) and
-    ``still_done_at_end`` (of THOSE, the ones still at both stages at the last step)."""
+    ``still_done_at_end`` (of THOSE, the ones still at both stages at the last step), and per stage
+    ``stage_<k>_standing_at_end`` (of the episodes that reached stage k at some step, the ones still at stage k
+    or beyond at the last step: a stage that was built and then knocked down, or taken apart, counts out)."""
     n = len(outcomes)
     res: dict = {"n": n}
     for stage in range(1, N_STAGES + 1):
@@ -186,4 +188,7 @@ def summarise_stages(outcomes: list[StageOutcome]) -> dict:
         res["full_length"] = len(full)
         res["completed_both"] = share(len(completed), len(full))
         res["still_done_at_end"] = share(sum(bool(o.stayed_done) for o in completed), len(completed))
+        for stage in range(1, N_STAGES + 1):
+            built = [o for o in full if o.reached(stage)]
+            res[f"stage_{stage}_standing_at_end"] = share(sum(o.stages_at_end >= stage for o in built), len(built))
     return res
