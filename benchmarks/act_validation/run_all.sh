@@ -12,11 +12,13 @@ ENVMAP="--policy.normalization_mapping='{\"VISUAL\":\"MEAN_STD\",\"STATE\":\"MEA
 R=results/act_validation
 W=outputs/act_validation
 DRY=${DRY:-}
+ONLY=${ONLY:-}  # e.g. ONLY=cvae: only the steps whose label contains it
 # A step whose results JSON exists is skipped: rerunning it would reuse the runs but rewrite their
 # provenance (git, load, time) with today's.
 step() {
   local label=$1 out; shift
   out=$(printf '%s\n' "$@" | grep -A1 -x -- --results | tail -1)
+  if [ -n "$ONLY" ] && [[ "$label" != *"$ONLY"* ]]; then return; fi
   if [ -f "$out" ] && [ -z "$DRY" ]; then echo "=== $label: $out exists, skipped"; return; fi
   echo "=== [$(date -u +%H:%M:%S) UTC] $label"; "${PC[@]}" "$@" $DRY; echo "=== [$(date -u +%H:%M:%S) UTC] done rc=$?"
 }
@@ -36,3 +38,6 @@ step "cause 3: act + ENV at chunk 30" --policies act --chunk_size 30 --n_action_
 # 6. a variation of act_histat: lr 3e-4
 step "variation: act_histat lr 3e-4" --policies act_histat --chunk_size 8 --n_action_steps 1 --lrs 3e-4 \
   --common_args="$COMMON" --work_dir $W/fixed --results $R/act_histat_lr3e-4.json
+# 7. whether ACT's cVAE helps at this budget (the issue's search asks): LeRobot ACT + ENV without it
+step "cvae: act + ENV, use_vae=false" --policies act --chunk_size 8 --n_action_steps 1 --lrs 1e-4 \
+  --common_args="$COMMON --policy.use_vae=false" --act_args="$ENVMAP" --work_dir $W/no_vae --results $R/no_vae.json
