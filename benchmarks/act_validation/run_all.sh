@@ -41,3 +41,6 @@ step "variation: act_histat lr 3e-4" --policies act_histat --chunk_size 8 --n_ac
 # 7. whether ACT's cVAE helps at this budget (the search asks): LeRobot ACT + ENV without it
 step "cvae: act + ENV, use_vae=false" --policies act --chunk_size 8 --n_action_steps 1 --lrs 1e-4 \
   --common_args="$COMMON --policy.use_vae=false" --act_args="$ENVMAP" --work_dir $W/no_vae --results $R/no_vae.json
+# 8. dropout (ACT's 0.1; our policies train without): LeRobot ACT + ENV with --policy.dropout=0
+step "dropout: act + ENV, dropout 0" --policies act --chunk_size 8 --n_action_steps 1 --lrs 1e-4 \
+  --common_args="$COMMON --policy.dropout=0.0" --act_args="$ENVMAP" --work_dir $W/dropout0 --results $R/dropout0.json
