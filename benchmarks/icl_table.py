@@ -145,6 +145,7 @@ def report_line(row: str, col: str, s: dict, outcomes: list) -> str:
 
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    # the lambdas look prompt_demos and measure_cell up when called (tests replace them on this module)
     return prompt_table.run_table(
         parse_args(argv), argv, script="benchmarks/icl_table.py", rows=ROWS, columns=COLUMNS,
         prompted_rows=PROMPTED_ROWS, prompt_demos=lambda a: prompt_demos(a),

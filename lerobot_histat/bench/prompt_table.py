@@ -23,7 +23,7 @@ from lerobot_histat.bench.machine import machine_info
 
 __all__ = ["add_table_arguments", "cell_meta", "cell_path", "checkpoint_id", "data_fingerprints", "fmt_share",
            "load_models", "measure_cells", "missing_prompts", "oracle_on_held_out", "prompt_actions_by_task",
-           "read_or_measure_cell", "result_header", "run_table", "split_list", "write_result"]
+           "read_or_measure_cell", "result_header", "row_checkpoint", "run_table", "split_list", "write_result"]
 
 
 def add_table_arguments(p: argparse.ArgumentParser, *, rows: str, work_dir: str, out: str, prompt_help: str,
@@ -228,13 +228,22 @@ def missing_prompts(rows: Iterable[str], columns: Iterable[str], column_variants
     return [v.task for c in columns for v in column_variants[c] if v.task not in prompt_actions]
 
 
+#: rows measured with a checkpoint of their own (the prompted rows use ``--checkpoint``)
+OWN_CHECKPOINT_ROWS = {"bc": "bc_checkpoint", "oracle": "oracle_checkpoint"}
+
+
+def row_checkpoint(a, row: str, prompted_rows: Sequence[str]) -> str | None:
+    """The checkpoint a row is measured with (None: not given, or a row without one, e.g. the replay)."""
+    if row in prompted_rows:
+        return a.checkpoint
+    return getattr(a, OWN_CHECKPOINT_ROWS[row]) if row in OWN_CHECKPOINT_ROWS else None
+
+
 def cell_meta(a, row: str, prompted_rows: Sequence[str]) -> dict:
     """What a cell's outcomes depend on besides its row and column, kept in its file and checked when it is
     read back: full length or not, the seeds' range, the episode count and the row's checkpoint."""
-    own = {"bc": a.bc_checkpoint, "oracle": a.oracle_checkpoint}
-    ckpt = a.checkpoint if row in prompted_rows else own.get(row)
     return {"full_length": a.full_length, "seeds": a.seeds, "episodes_per_cell": a.episodes,
-            "checkpoint": checkpoint_id(ckpt)}
+            "checkpoint": checkpoint_id(row_checkpoint(a, row, prompted_rows))}
 
 
 def oracle_on_held_out(row: str, column: str) -> bool:
@@ -262,8 +271,8 @@ def run_table(a, argv: list[str] | None, *, script: str, rows: dict[str, str], c
     unknown = [r for r in wanted if r not in rows]
     if unknown:
         raise SystemExit(f"unknown rows {unknown}; choose from {list(rows)}")
-    need = {**{r: "checkpoint" for r in prompted_rows}, "bc": "bc_checkpoint", "oracle": "oracle_checkpoint"}
-    wanted = [r for r in wanted if r not in need or getattr(a, need[r])]
+    needs_one = (*prompted_rows, *OWN_CHECKPOINT_ROWS)
+    wanted = [r for r in wanted if r not in needs_one or row_checkpoint(a, r, prompted_rows)]
     measure_now = split_list(a.columns)
     unknown = [c for c in measure_now if c not in columns]
     if unknown:
@@ -278,10 +287,11 @@ def run_table(a, argv: list[str] | None, *, script: str, rows: dict[str, str], c
                          f"(lerobot-histat-record --extra_tasks=...) or leave those columns out (--columns)")
     work.mkdir(parents=True, exist_ok=True)
     models = load_models(a, load, prompt_ds)
+    metas = {r: cell_meta(a, r, prompted_rows) for r in wanted}  # once a row: it hashes the row's weights
     cells, timing = measure_cells(
         wanted, columns, work=work, full_length=a.full_length, measure_now=measure_now,
         measure=lambda row, col: measure(row, col, a, models, prompt_actions), outcome_type=outcome_type,
-        summarise=summarise, meta=lambda row: cell_meta(a, row, prompted_rows), skip=skip, report=report)
+        summarise=summarise, meta=metas.__getitem__, skip=skip, report=report)
     table = markdown(cells, a)
     print("\n" + table)
     result = {**result_header(script, argv, a), "split": split, "cells": cells, "seconds_measured_now": timing,
