@@ -26,7 +26,8 @@ of the episodes that completed both stages of the judged order at some step, the
 the last step (95% Wilson). Its cells go to ``<work_dir>/<row>_<column>_full_length.json``.
 
 Resumable: each cell's per-episode outcomes go to ``<work_dir>/<row>_<column>.json`` as soon as they are
-measured, and a cell whose file exists is not rerun (delete it to measure again).
+measured, and a cell whose file exists is not rerun (delete it to measure again); a file measured with other
+weights, seeds or episode count is refused, not read back.
 
     python benchmarks/icl_stack_table.py --checkpoint outputs/icl_stack/train_icrt/checkpoints/last/pretrained_model \
         --bc_checkpoint outputs/icl_stack/train_bc/checkpoints/last/pretrained_model \

@@ -23,7 +23,8 @@ cell reports, of the episodes that placed it, the share still placed at the end 
 ``<work_dir>/<row>_<column>_full_length.json``, apart from the stop-at-first-placement ones.
 
 Resumable: each cell's outcomes go to ``<work_dir>/<row>_<column>.json`` as soon as they are measured, and a
-cell whose file exists is not rerun (delete it to measure again).
+cell whose file exists is not rerun (delete it to measure again); a file measured with other weights, seeds or
+episode count is refused, not read back.
 
     python benchmarks/icl_table.py --checkpoint outputs/icl/train_icrt/checkpoints/last/pretrained_model \
         --prompt_root outputs/icl/data/prompts --work_dir outputs/icl/table --out results/icl/table.json

@@ -4,7 +4,8 @@ per-cell files, the fingerprints of the data a figure came from, and writing the
 
 A table is rows (a policy or a reference, e.g. the right prompt, BC, replay) by columns (trained / held-out
 variants); each cell's per-episode outcomes go to ``<work_dir>/<row>_<column>[_full_length].json`` as soon as
-they are measured, and a cell whose file exists is read back instead of rerun (delete it to measure again).
+they are measured, and a cell whose file exists is read back instead of rerun (delete it to measure again),
+unless it was measured with other weights, seeds or episode count (``cell_meta``): then it is refused.
 """
 
 from __future__ import annotations
