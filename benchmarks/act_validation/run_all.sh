@@ -44,3 +44,8 @@ step "cvae: act + ENV, use_vae=false" --policies act --chunk_size 8 --n_action_s
 # 8. dropout (ACT's 0.1; our policies train without): LeRobot ACT + ENV with --policy.dropout=0
 step "dropout: act + ENV, dropout 0" --policies act --chunk_size 8 --n_action_steps 1 --lrs 1e-4 \
   --common_args="$COMMON --policy.dropout=0.0" --act_args="$ENVMAP" --work_dir $W/dropout0 --results $R/dropout0.json
+# 9-10. a second training seed (1001) for the dropout comparison: the baseline (ACT's 0.1) and dropout 0
+step "seed 1001: act + ENV (dropout 0.1)" --policies act --chunk_size 8 --n_action_steps 1 --lrs 1e-4 --seed 1001 \
+  --common_args="$COMMON" --act_args="$ENVMAP" --work_dir $W/seed1001 --results $R/seed1001_baseline.json
+step "seed 1001: dropout: act + ENV, dropout 0" --policies act --chunk_size 8 --n_action_steps 1 --lrs 1e-4 --seed 1001 \
+  --common_args="$COMMON --policy.dropout=0.0" --act_args="$ENVMAP" --work_dir $W/seed1001_dropout0 --results $R/seed1001_dropout0.json
