@@ -172,14 +172,21 @@ def test_a_cell_measured_with_another_checkpoint_or_seeds_is_refused_not_passed_
         with pytest.raises(SystemExit, match="delete it to measure the cell again") as e:
             read_or_measure_cell(path, StageOutcome, lambda: [], {**meta, **change})
         assert str(path) in str(e.value)
-    # an old file without a key is read back (files from before the key was kept)
+    # an old file without a key is read back (files from before the key was kept) ...
     assert read_or_measure_cell(path, StageOutcome, lambda: [], {"batch": 3})[0] == outs
+    # ... except one with a default: this file was measured without snapping the gripper
+    assert read_or_measure_cell(path, StageOutcome, lambda: [], {"snap_binary_actions": False})[0] == outs
+    with pytest.raises(SystemExit, match="snap_binary_actions=False, not this run's snap_binary_actions=True"):
+        read_or_measure_cell(path, StageOutcome, lambda: [], {**meta, "snap_binary_actions": True})
     # each row is keyed to its own checkpoint
     from benchmarks.icl_stack_table import PROMPTED_ROWS, parse_args
     a = parse_args(["--prompt_root", "x", "--checkpoint", str(last), "--bc_checkpoint", "b"])
     assert cell_meta(a, "right_prompt", PROMPTED_ROWS)["checkpoint"]["path"] == str(step.resolve())
     assert cell_meta(a, "bc", PROMPTED_ROWS)["checkpoint"] == checkpoint_id("b")
     assert cell_meta(a, "replay", PROMPTED_ROWS)["checkpoint"] is None
+    assert cell_meta(a, "right_prompt", PROMPTED_ROWS)["snap_binary_actions"] is False
+    snapping = parse_args(["--prompt_root", "x", "--checkpoint", str(last), "--snap_binary_actions"])
+    assert cell_meta(snapping, "right_prompt", PROMPTED_ROWS)["snap_binary_actions"] is True
 
 
 def test_measure_cells_resumes_skips_and_measures_only_the_columns_asked(tmp_path):

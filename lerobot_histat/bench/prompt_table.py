@@ -14,6 +14,7 @@ import argparse
 import dataclasses
 import hashlib
 import json
+import logging
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -21,6 +22,8 @@ from pathlib import Path
 
 from lerobot_histat.atomic_write import write_text_atomically
 from lerobot_histat.bench.machine import machine_info
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["add_table_arguments", "cell_meta", "cell_path", "checkpoint_id", "data_fingerprints", "fmt_share",
            "load_models", "measure_cells", "missing_prompts", "oracle_on_held_out", "prompt_actions_by_task",
@@ -42,6 +45,10 @@ def add_table_arguments(p: argparse.ArgumentParser, *, rows: str, work_dir: str,
     p.add_argument("--seeds", choices=("test", "validation"), default="test")
     p.add_argument("--batch_size", type=int, default=10)
     p.add_argument("--full_length", action="store_true", help=full_length_help)
+    p.add_argument("--snap_binary_actions", action="store_true",
+                   help="snap the checkpoints' two-valued action dimensions (the gripper) to their two values "
+                        "(policies/binary_actions.py), also for checkpoints trained without "
+                        "--policy.snap_binary_actions")
     p.add_argument("--work_dir", default=work_dir)
     p.add_argument("--out", default=out)
     return p
@@ -57,6 +64,10 @@ def cell_path(work: Path, row: str, column: str, full_length: bool) -> Path:
     return Path(work) / f"{row}_{column}{'_full_length' if full_length else ''}.json"
 
 
+#: cell-file keys added after files were first written, and what a file without one was measured with
+META_DEFAULTS = {"snap_binary_actions": False}
+
+
 def read_or_measure_cell(path: Path, outcome_type: type, measure: Callable[[], list],
                          meta: dict | None = None) -> tuple[list, float | None]:
     """``(outcomes, seconds)``: the cell file's outcomes (``outcome_type(**episode)``; seconds None: nothing
@@ -68,7 +79,9 @@ def read_or_measure_cell(path: Path, outcome_type: type, measure: Callable[[], l
     path = Path(path)
     if path.exists():
         stored = json.loads(path.read_text())
-        clash = {k: (stored[k], v) for k, v in (meta or {}).items() if k in stored and stored[k] != v}
+        # a key a file from before it was kept lacks reads as its default (META_DEFAULTS), else is not compared
+        old = {k: stored.get(k, META_DEFAULTS.get(k)) for k in (meta or {}) if k in stored or k in META_DEFAULTS}
+        clash = {k: (old[k], v) for k, v in (meta or {}).items() if k in old and old[k] != v}
         if clash:
             then = ", ".join(f"{k}={old!r}" for k, (old, _) in clash.items())
             now = ", ".join(f"{k}={new!r}" for k, (_, new) in clash.items())
@@ -142,6 +155,12 @@ def load_models(a, load: Callable, prompt_ds) -> dict:
         models["bc"] = load(a.bc_checkpoint)
     if a.oracle_checkpoint:
         models["oracle"] = load(a.oracle_checkpoint)
+    if getattr(a, "snap_binary_actions", False):
+        from lerobot_histat.policies.binary_actions import add_binary_action_snap
+
+        for name, (_policy, _pre, post) in models.items():
+            step = add_binary_action_snap(post)
+            logger.info("%s: snapping action dimensions %s to their two values", name, step.dims or "none")
     return models
 
 
@@ -205,6 +224,7 @@ def result_header(script: str, argv: list[str] | None, a, fingerprints: Callable
         "machine": machine_info(),  # with the git commit
         "data": fingerprints(a),
         "seeds": a.seeds, "full_length": a.full_length,
+        "snap_binary_actions": bool(getattr(a, "snap_binary_actions", False)),
         "checkpoints": {"icrt": a.checkpoint, "bc": a.bc_checkpoint, "oracle": a.oracle_checkpoint},
         "prompt_root": a.prompt_root,
     }
@@ -242,9 +262,11 @@ def row_checkpoint(a, row: str, prompted_rows: Sequence[str]) -> str | None:
 
 def cell_meta(a, row: str, prompted_rows: Sequence[str]) -> dict:
     """What a cell's outcomes depend on besides its row and column, kept in its file and checked when it is
-    read back: full length or not, the seeds' range, the episode count and the row's checkpoint."""
+    read back: full length or not, the seeds' range, the episode count, the row's checkpoint and whether its
+    binary actions were snapped."""
     return {"full_length": a.full_length, "seeds": a.seeds, "episodes_per_cell": a.episodes,
-            "checkpoint": checkpoint_id(row_checkpoint(a, row, prompted_rows))}
+            "checkpoint": checkpoint_id(row_checkpoint(a, row, prompted_rows)),
+            "snap_binary_actions": bool(getattr(a, "snap_binary_actions", False))}
 
 
 def oracle_on_held_out(row: str, column: str) -> bool:

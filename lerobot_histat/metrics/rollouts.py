@@ -49,7 +49,8 @@ def run_past_success(env_cfg, task: str):
 def rollout_records(policy, preprocessor, postprocessor, env_cfg, env_task: str, seeds: Sequence[int], *,
                     record: Callable[[dict], object], reached: Callable[[object], bool],
                     prompt_text: str | None = None, batch_size: int = 10, full_length: bool = False,
-                    prompt_seed: int | None = None) -> list[list]:
+                    prompt_seed: int | None = None,
+                    record_step: Callable[[object, np.ndarray, dict], object] | None = None) -> list[list]:
     """Roll ``policy`` out on ``env_task`` from ``seeds`` (``batch_size`` envs at a time) and return, per seed,
     ``record(info)`` of every step run. ``prompt_text``: the task text the policy picks its prompt by
     (``config.prompt_task``, only for a policy with ``use_prompt``; None = the env's own task text chooses, as
@@ -59,7 +60,9 @@ def rollout_records(policy, preprocessor, postprocessor, env_cfg, env_task: str,
     then every episode runs to the env's step limit, or until the env ends it). ``prompt_seed``: seed the
     policy's prompt draws (``config.seed``, with ``prompt_sampling='random'``) with ``prompt_seed + i`` for
     the batch starting at the ``i``-th seed, instead of the policy's own seed at every batch: a row's own
-    draws. The policy's ``prompt_task`` and ``seed`` are restored afterwards."""
+    draws. ``record_step(env, action, info)``: kept instead of ``record(info)`` when given, for a trace that
+    needs the simulator or the executed action (e.g. ``benchmarks/icl_release_trace.py``); ``reached`` then
+    reads what it returns. The policy's ``prompt_task`` and ``seed`` are restored afterwards."""
     from lerobot.envs.factory import make_env_pre_post_processors
     from lerobot.envs.utils import preprocess_observation
 
@@ -96,7 +99,7 @@ def rollout_records(policy, preprocessor, postprocessor, env_cfg, env_task: str,
                         continue
                     o, _r, term, trunc, info = env.step(action[i])
                     obs[i] = o
-                    history[i].append(record(info))
+                    history[i].append(record(info) if record_step is None else record_step(env, action[i], info))
                     done[i] |= bool(reached(history[i][-1]))
                     ended[i] = term or trunc
                 if ended.all() or (done.all() and not full_length):

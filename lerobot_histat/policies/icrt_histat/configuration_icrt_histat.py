@@ -169,6 +169,10 @@ class ICRTHistatConfig(PreTrainedConfig):
             for t with weights ``exp(-coeff * i)``, ``i = 0`` for the OLDEST prediction (ACT's convention),
             also with ``n_action_steps > 1``. ICRT weights newer predictions more (``exp(0.05 i)`` over its
             queue, oldest first), which is ``coeff = -0.05`` here.
+        snap_binary_actions: the post-processor snaps every action dimension that takes only two values in
+            the training data (an open/close gripper command, found from the dataset statistics) to the
+            nearer of the two (``policies/binary_actions.py``): a chunk average of +0.3 where the
+            demonstrations open to +1 would open a position-controlled gripper only part way.
         optimizer_lr, optimizer_weight_decay, optimizer_grad_clip_norm: AdamW (PyTorch's fused kernel,
             ``policies/optim.py``) learning rate, weight decay (matrices and embedding tables; not norms and
             biases) and gradient-norm clip.
@@ -247,6 +251,7 @@ class ICRTHistatConfig(PreTrainedConfig):
 
     # Inference.
     temporal_ensemble_coeff: float | None = -0.05
+    snap_binary_actions: bool = False
 
     # Training preset.
     optimizer_lr: float = 3e-4

@@ -20,7 +20,8 @@ Pre-processor (every training batch and every rollout observation goes through i
 - :class:`ICRTPromptNormalizerStep` normalises the ``prompt.*`` features with the same statistics and
   LeRobot code as the query.
 
-Post-processor: unnormalise ``action`` -> CPU.
+Post-processor: unnormalise ``action`` -> (``snap_binary_actions``: snap two-valued dimensions,
+``policies/binary_actions.py``) -> CPU.
 
 Prompt keys (``G`` prompts of ``M`` steps): ``prompt.<feature>`` ``(G, M, ...)`` for the state, env-state,
 camera and ``action`` features, ``prompt.timestamps (G, M)`` (frame / (episode length - 1)),
@@ -51,6 +52,7 @@ from torch import Tensor
 
 from lerobot_histat.datasets.episode_progress import EpisodeTable
 from lerobot_histat.datasets.prompt_bank import PromptBank, PromptBankError, PromptEpisode
+from lerobot_histat.policies.binary_actions import snap_step_for
 from lerobot_histat.policies.icrt_histat.configuration_icrt_histat import ACTION, ICRTHistatConfig
 from lerobot_histat.policies.observation_checks import ObservationMismatchError, check_observation  # noqa: F401 (re-exported)
 
@@ -399,7 +401,13 @@ def make_icrt_histat_pre_post_processors(
         features={**config.input_features, **config.output_features}, norm_map=config.normalization_mapping,
         stats=dataset_stats,
     )
+    output_steps = [s.unnormalize, s.to_cpu]
+    if config.snap_binary_actions:
+        snap = snap_step_for(dataset_stats)
+        logger.info("snap_binary_actions: action dimensions %s take two values in the training data; they are "
+                    "snapped to them", snap.dims or "none")
+        output_steps.insert(1, snap)
     return make_policy_processor_pipelines(
         input_steps=[s.rename_observations, s.add_batch_dim, check, s.to_device, context, s.normalize, prompt_norm],
-        output_steps=[s.unnormalize, s.to_cpu],
+        output_steps=output_steps,
     )
