@@ -9,7 +9,9 @@ the stages. Per episode that builds stage 1 it reports, around the first step it
   commands +1 to open, so a value well below 1 is a release only part way);
 * ``opened_fully``: the fingers opened past the expert's release threshold (6 cm) within 10 steps;
 * ``regrasped``: the cube just placed was grasped again within 20 steps;
-* ``lost_within_20``: stage 1 no longer stood within 20 steps, and ``standing_at_end``.
+* ``lost_within_20``: stage 1 no longer stood within 20 steps, and ``standing_at_end``;
+* for a loss within 20 steps, how far the TCP rose and travelled in the plane before it
+  (``tcp_rise_before_loss``, ``tcp_travel_before_loss``; the expert rises 8-11 cm before it moves on).
 
     python benchmarks/icl_release_trace.py --checkpoint outputs/icl_stack_general/train/checkpoints/last/pretrained_model \\
         --prompt_root outputs/icl_stack_general/data/prompts --prompt_repo_id local/stack_prompts \\
@@ -61,6 +63,7 @@ def step_record(env, action: np.ndarray, info: dict) -> dict:
     fingers = scene.agent.robot.get_qpos()[0, -2:]
     return {"on": np.asarray(info["on"], dtype=bool).reshape(3, 3).tolist(),
             "gripper": float(action[gripper_index(env)]), "fingers": float(fingers.sum()),
+            "tcp": [round(float(x), 4) for x in scene.agent.tcp.pose.p[0]],
             "grasped": [bool(g) for g in scene.lerobot_privileged_state()["cubes_grasped"][0]]}
 
 
@@ -80,7 +83,19 @@ def around_stage_1(rows: list[dict], stages: str, mover: int) -> dict | None:
         "regrasped": any(r["grasped"][mover] for r in rows[first + 1:first + LOST_WITHIN]),
         "lost_within_20": "0" in after,
         "standing_at_end": stages[-1] != "0",
+        **moved_before_loss(rows, first, stages.find("0", first)),
     }
+
+
+def moved_before_loss(rows: list[dict], first: int, lost: int) -> dict:
+    """How the TCP moved from the first step stage 1 stood to the step it was first lost (within
+    ``LOST_WITHIN``): its rise and its travel in the plane (m); a lost cube with little rise and some travel
+    was dragged off sideways, with the fingers still around it."""
+    if lost < 0 or lost - first > LOST_WITHIN or "tcp" not in rows[first]:
+        return {}
+    a, b = np.asarray(rows[first]["tcp"]), np.asarray(rows[lost]["tcp"])
+    return {"lost_after_steps": lost - first, "tcp_rise_before_loss": round(float(b[2] - a[2]), 4),
+            "tcp_travel_before_loss": round(float(np.linalg.norm(b[:2] - a[:2])), 4)}
 
 
 def main(argv=None) -> int:
@@ -111,7 +126,9 @@ def main(argv=None) -> int:
     summary = {"episodes": len(episodes), "built_stage_1": n, "n": n,
                "median_max_release_command": float(np.median([b["max_release_command"] for b in built])) if n else None,
                **{key: share(sum(b[key] for b in built), n)
-                  for key in ("opened_fully", "regrasped", "lost_within_20", "standing_at_end")}}
+                  for key in ("opened_fully", "regrasped", "lost_within_20", "standing_at_end")},
+               **{f"median_{key}": _median([b[key] for b in built if key in b])
+                  for key in ("lost_after_steps", "tcp_rise_before_loss", "tcp_travel_before_loss")}}
     table = markdown(summary, a)
     print("\n" + table)
     result = {**prompt_table.result_header("benchmarks/icl_release_trace.py", argv, _Header(a)),
@@ -135,7 +152,14 @@ def markdown(s: dict, a) -> str:
         f"| the placed cube grasped again within {LOST_WITHIN} steps | {fmt(s, 'regrasped')} |",
         f"| stage 1 lost within {LOST_WITHIN} steps | {fmt(s, 'lost_within_20')} |",
         f"| stage 1 standing at the end | {fmt(s, 'standing_at_end')} |",
+        f"| of the losses within {LOST_WITHIN} steps, median steps after it stood / TCP rise (m) / TCP travel "
+        f"in the plane (m) before it | {s['median_lost_after_steps']} / {s['median_tcp_rise_before_loss']} / "
+        f"{s['median_tcp_travel_before_loss']} |",
     ])
+
+
+def _median(values: list) -> float | None:
+    return round(float(np.median(values)), 4) if values else None
 
 
 class _Header:

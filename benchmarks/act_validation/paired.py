@@ -17,9 +17,8 @@ import json
 import sys
 from pathlib import Path
 
-from scipy.stats import binomtest
-
 from lerobot_histat.metrics.stats import wilson
+from lerobot_histat.suite.report import mcnemar
 
 
 def successes(path: str) -> list[bool]:
@@ -28,10 +27,6 @@ def successes(path: str) -> list[bool]:
     if len(tasks) != 1:
         raise SystemExit(f"{path}: expected one task, found {len(tasks)}")
     return [bool(s) for s in tasks[0]["metrics"]["successes"]]
-
-
-def exact_mcnemar(a_only: int, b_only: int) -> float:
-    return float(binomtest(a_only, a_only + b_only, 0.5).pvalue) if a_only + b_only else 1.0
 
 
 def share(k: int, n: int) -> str:
@@ -51,14 +46,15 @@ def main(argv=None) -> int:
         sa, sb = successes(path_a), successes(path_b)
         if len(sa) != len(sb):
             raise SystemExit(f"seed {seed}: {len(sa)} episodes in {path_a}, {len(sb)} in {path_b}; not paired")
-        a_only = sum(x and not y for x, y in zip(sa, sb))
-        b_only = sum(y and not x for x, y in zip(sa, sb))
+        a_only, b_only, _n, p_value = mcnemar(dict(enumerate(sa)), dict(enumerate(sb)))
         rows.append({"training_seed": int(seed), "a": path_a, "b": path_b, "n": len(sa), "a_successes": sum(sa),
-                     "b_successes": sum(sb), "a_only": a_only, "b_only": b_only, "p": exact_mcnemar(a_only, b_only)})
+                     "b_successes": sum(sb), "a_only": a_only, "b_only": b_only, "p": p_value})
         a_tot, b_tot, n_tot = a_tot + sum(sa), b_tot + sum(sb), n_tot + len(sa)
         a_only_tot, b_only_tot = a_only_tot + a_only, b_only_tot + b_only
+    pooled_a = {(r["training_seed"], i): x for r in rows for i, x in enumerate(successes(r["a"]))}
+    pooled_b = {(r["training_seed"], i): x for r in rows for i, x in enumerate(successes(r["b"]))}
     pooled = {"n": n_tot, "a_successes": a_tot, "b_successes": b_tot, "a_only": a_only_tot, "b_only": b_only_tot,
-              "p": exact_mcnemar(a_only_tot, b_only_tot)}
+              "p": mcnemar(pooled_a, pooled_b)[3]}
     lines = [f"| training seed | {a.label_a} | {a.label_b} | only {a.label_a} / only {a.label_b} | exact McNemar p |",
              "|---|---|---|---|---|"]
     for r in rows:

@@ -49,3 +49,8 @@ step "seed 1001: act + ENV (dropout 0.1)" --policies act --chunk_size 8 --n_acti
   --common_args="$COMMON" --act_args="$ENVMAP" --work_dir $W/seed1001 --results $R/seed1001_baseline.json
 step "seed 1001: dropout: act + ENV, dropout 0" --policies act --chunk_size 8 --n_action_steps 1 --lrs 1e-4 --seed 1001 \
   --common_args="$COMMON --policy.dropout=0.0" --act_args="$ENVMAP" --work_dir $W/seed1001_dropout0 --results $R/seed1001_dropout0.json
+# 11-12. a third training seed (1002), the same pair
+step "seed 1002: act + ENV (dropout 0.1)" --policies act --chunk_size 8 --n_action_steps 1 --lrs 1e-4 --seed 1002 \
+  --common_args="$COMMON" --act_args="$ENVMAP" --work_dir $W/seed1002 --results $R/seed1002_baseline.json
+step "seed 1002: dropout: act + ENV, dropout 0" --policies act --chunk_size 8 --n_action_steps 1 --lrs 1e-4 --seed 1002 \
+  --common_args="$COMMON --policy.dropout=0.0" --act_args="$ENVMAP" --work_dir $W/seed1002_dropout0 --results $R/seed1002_dropout0.json
