@@ -19,13 +19,8 @@ import sys
 from pathlib import Path
 
 from lerobot_histat.metrics.stage_following import N_STAGES
-from lerobot_histat.metrics.stats import wilson
+from lerobot_histat.metrics.stats import format_share as share
 from lerobot_histat.suite.report import mcnemar
-
-
-def share(k: int, n: int) -> str:
-    lo, hi = wilson(k, n)
-    return f"{k}/{n} = {100 * k / n:.0f}% ({100 * lo:.0f}-{100 * hi:.0f}%)"
 
 
 def measures(path: str) -> dict[str, dict[int, bool]]:

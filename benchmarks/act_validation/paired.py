@@ -17,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-from lerobot_histat.metrics.stats import wilson
+from lerobot_histat.metrics.stats import format_share as share
 from lerobot_histat.suite.report import mcnemar
 
 
@@ -27,11 +27,6 @@ def successes(path: str) -> list[bool]:
     if len(tasks) != 1:
         raise SystemExit(f"{path}: expected one task, found {len(tasks)}")
     return [bool(s) for s in tasks[0]["metrics"]["successes"]]
-
-
-def share(k: int, n: int) -> str:
-    lo, hi = wilson(k, n)
-    return f"{k}/{n} = {100 * k / n:.0f}% ({100 * lo:.0f}-{100 * hi:.0f}%)"
 
 
 def main(argv=None) -> int:
