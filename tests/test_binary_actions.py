@@ -99,3 +99,23 @@ def test_the_post_processor_snaps_after_unnormalising_and_keeps_the_step_when_sa
 def test_a_post_processor_without_an_unnormaliser_is_refused():
     with pytest.raises(ValueError, match="no UnnormalizerProcessorStep"):
         add_binary_action_snap(PolicyProcessorPipeline(steps=[]))
+
+
+def test_the_tables_add_the_step_to_every_loaded_checkpoint_when_asked():
+    from argparse import Namespace
+
+    from lerobot_histat.bench.prompt_table import load_models
+
+    stats = _stats()
+    stats["observation.state"] = {k: np.zeros(3, np.float32) if k != "std" else np.ones(3, np.float32)
+                                  for k in ("min", "max", "mean", "std")}
+
+    def load(_path):
+        _pre, post = make_pre_post_processors(_config(False), dataset_stats=stats)
+        return object(), _pre, post
+
+    for snap in (False, True):
+        a = Namespace(checkpoint=None, bc_checkpoint="bc", oracle_checkpoint="oracle", snap_binary_actions=snap)
+        models = load_models(a, load, prompt_ds=None)
+        for _policy, _pre, post in models.values():
+            assert any(isinstance(s, SnapBinaryActionsStep) for s in post.steps) == snap
