@@ -28,3 +28,9 @@ echo "STACK_DONE $(date +%T)"
   --snap_binary_actions --work_dir outputs/icl_entity_pointer/table_test_full_snap \
   --out results/icl/entity_pointer_snap_full_length_test.json
 echo "EVAL_DONE $(date +%T)"
+# CubeToZone, the checkpoint trained on demonstrations resting to the step limit (docs/in_context.md), the same way
+.venv/bin/python benchmarks/icl_table.py --checkpoint outputs/icl_rest/train/checkpoints/last/pretrained_model \
+  --prompt_root outputs/icl_rest/data/prompts --episodes 50 --seeds test --rows right_prompt --full_length \
+  --snap_binary_actions --work_dir outputs/icl_rest/table_test_full_snap \
+  --out results/icl/rest_snap_full_length_test.json
+echo "REST_DONE $(date +%T)"
