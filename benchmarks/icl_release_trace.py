@@ -27,6 +27,7 @@ import sys
 import time
 
 import numpy as np
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_histat.bench import prompt_table
 from lerobot_histat.bench.loading import load_for_eval
@@ -48,6 +49,8 @@ def parse_args(argv):
     p.add_argument("--batch_size", type=int, default=5)
     p.add_argument("--snap_binary_actions", action="store_true")
     p.add_argument("--out", required=True)
+    # what the tables' loader and result header read besides these: no baselines, validation seeds, full length
+    p.set_defaults(bc_checkpoint=None, oracle_checkpoint=None, seeds="validation", full_length=True)
     return p.parse_args(argv)
 
 
@@ -101,9 +104,7 @@ def moved_before_loss(rows: list[dict], first: int, lost: int) -> dict:
 def main(argv=None) -> int:
     a = parse_args(argv)
     t0 = time.time()
-    prompt_ds, _ = prompt_table.prompt_actions_by_task(a.prompt_repo_id, a.prompt_root,
-                                                       lambda text: STACK_ORDER.by_description(text).task)
-    a.bc_checkpoint = a.oracle_checkpoint = None
+    prompt_ds = LeRobotDataset(a.prompt_repo_id, root=a.prompt_root)
     policy, pre, post = prompt_table.load_models(a, load_for_eval, prompt_ds)["icrt"]
     episodes = []
     for k, v in enumerate(STACK_ORDER.train):
@@ -124,14 +125,14 @@ def main(argv=None) -> int:
     built = [e["release"] for e in episodes if e["release"] is not None]
     n = len(built)
     summary = {"episodes": len(episodes), "built_stage_1": n, "n": n,
-               "median_max_release_command": float(np.median([b["max_release_command"] for b in built])) if n else None,
+               "median_max_release_command": _median([b["max_release_command"] for b in built]),
                **{key: share(sum(b[key] for b in built), n)
                   for key in ("opened_fully", "regrasped", "lost_within_20", "standing_at_end")},
                **{f"median_{key}": _median([b[key] for b in built if key in b])
                   for key in ("lost_after_steps", "tcp_rise_before_loss", "tcp_travel_before_loss")}}
     table = markdown(summary, a)
     print("\n" + table)
-    result = {**prompt_table.result_header("benchmarks/icl_release_trace.py", argv, _Header(a)),
+    result = {**prompt_table.result_header("benchmarks/icl_release_trace.py", argv, a),
               "thresholds": {"open_fingers_m": OPEN_FINGERS, "steps_before": BEFORE, "steps_after": AFTER,
                              "open_within": OPEN_WITHIN, "lost_within": LOST_WITHIN},
               "seconds": round(time.time() - t0, 1), "summary": summary, "episodes": episodes}
@@ -160,13 +161,6 @@ def markdown(s: dict, a) -> str:
 
 def _median(values: list) -> float | None:
     return round(float(np.median(values)), 4) if values else None
-
-
-class _Header:
-    """The fields ``result_header`` reads, for a tool that is not a table."""
-
-    def __init__(self, a):
-        self.__dict__.update(vars(a), seeds="validation", full_length=True)
 
 
 if __name__ == "__main__":

@@ -35,6 +35,14 @@ def _stats(seed=0, episodes=5):
     return aggregate_stats(per_episode)
 
 
+def _stats_with_state():
+    """:func:`_stats` plus identity statistics of the 3-number state the configs below read."""
+    stats = _stats()
+    stats["observation.state"] = {k: np.zeros(3, np.float32) if k != "std" else np.ones(3, np.float32)
+                                  for k in ("min", "max", "mean", "std")}
+    return stats
+
+
 def test_binary_dimensions_are_found_from_the_statistics_alone():
     levels = binary_action_levels(_stats())
     assert sorted(levels) == [1, 4]
@@ -67,9 +75,7 @@ def _config(snap: bool) -> ICRTHistatConfig:
 
 
 def test_the_post_processor_snaps_after_unnormalising_and_keeps_the_step_when_saved(tmp_path):
-    stats = _stats()
-    stats["observation.state"] = {k: np.zeros(3, np.float32) if k != "std" else np.ones(3, np.float32)
-                                  for k in ("min", "max", "mean", "std")}
+    stats = _stats_with_state()
     _pre, plain = make_pre_post_processors(_config(False), dataset_stats=stats)
     _pre, snapping = make_pre_post_processors(_config(True), dataset_stats=stats)
     normalised = torch.randn(64, 5)
@@ -106,9 +112,7 @@ def test_the_tables_add_the_step_to_every_loaded_checkpoint_when_asked():
 
     from lerobot_histat.bench.prompt_table import load_models
 
-    stats = _stats()
-    stats["observation.state"] = {k: np.zeros(3, np.float32) if k != "std" else np.ones(3, np.float32)
-                                  for k in ("min", "max", "mean", "std")}
+    stats = _stats_with_state()
 
     def load(_path):
         _pre, post = make_pre_post_processors(_config(False), dataset_stats=stats)
